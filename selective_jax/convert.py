@@ -1,0 +1,296 @@
+"""Official PyTorch checkpoints -> Flax variables, and the project's checkpoint file.
+
+The conversion is driven by the Flax model's own variable tree: every official key is
+mapped to one Flax leaf, transposed once from PyTorch's layout, and checked against the
+shape the model expects. Missing, unexpected and mis-shaped keys are refused with a
+message that names them.
+
+Key mapping: the ``module.`` prefix that ``nn.DataParallel`` leaves is stripped; list
+indices join the preceding name (``layer1.0.conv1`` -> ``layer1_0/conv1``); ``weight``
+is a conv ``kernel`` (2D+ tensors: (O, I, *k) -> (*k, I, O); transposed convs
+(I, O, *k) -> (*k, O, I)) or a norm ``scale`` (1D); ``running_mean``/``running_var``
+go to ``batch_stats`` as ``mean``/``var``; ``num_batches_tracked`` is dropped.
+
+Command line::
+
+    python -m selective_jax.convert sceneflow.pth sceneflow.msgpack --model selective_raft
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Any, Mapping
+
+import jax
+import numpy as np
+from flax import serialization, traverse_util
+
+from selective_jax.models import ModelSpec, get_model_spec
+
+CHECKPOINT_FORMAT = "selective-jax/1"
+_MAX_LISTED = 12
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not fit the model it is loaded into."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FlaxTarget:
+    """Where one official tensor goes."""
+
+    collection: str
+    path: tuple[str, ...]
+    transposed_conv: bool = False
+
+
+def strip_data_parallel(state_dict: Mapping[str, Any]) -> dict[str, Any]:
+    """Remove the ``module.`` prefix that ``nn.DataParallel`` adds to every key."""
+    return {k[len("module."):] if k.startswith("module.") else k: v for k, v in state_dict.items()}
+
+
+def official_key_to_target(spec: ModelSpec, key: str) -> FlaxTarget | None:
+    """The Flax leaf for an official key, or None for keys without one."""
+    for pattern, replacement in spec.key_renames:
+        key = re.sub(pattern, replacement, key)
+    *modules, leaf = key.split(".")
+    if leaf == "num_batches_tracked":
+        return None
+    parts: list[str] = []
+    for part in modules:
+        if part.isdigit() and parts:
+            parts[-1] = f"{parts[-1]}_{part}"
+        else:
+            parts.append(part)
+    if parts and parts[0] in spec.module_prefixes:
+        parts = [*spec.module_prefixes[parts[0]], *parts[1:]]
+    transposed = spec.is_transposed_conv(".".join(modules))
+    if leaf == "running_mean":
+        return FlaxTarget("batch_stats", (*parts, "mean"))
+    if leaf == "running_var":
+        return FlaxTarget("batch_stats", (*parts, "var"))
+    if leaf == "bias":
+        return FlaxTarget("params", (*parts, "bias"))
+    if leaf == "weight":
+        return FlaxTarget("params", (*parts, "weight"), transposed)
+    raise CheckpointError(f"checkpoint key {key!r} has a leaf name this converter does not know")
+
+
+def _resolve_weight(target: FlaxTarget, ndim: int) -> FlaxTarget:
+    if target.path[-1] != "weight":
+        return target
+    leaf = "kernel" if ndim >= 2 else "scale"
+    return dataclasses.replace(target, path=(*target.path[:-1], leaf))
+
+
+def to_flax_layout(array: np.ndarray, transposed_conv: bool = False) -> np.ndarray:
+    """PyTorch (O, I, *k) -> Flax (*k, I, O); for transposed convs (I, O, *k) -> (*k, O, I)."""
+    if array.ndim < 2:
+        return array
+    spatial = tuple(range(2, array.ndim))
+    order = (*spatial, 0, 1) if transposed_conv else (*spatial, 1, 0)
+    return np.transpose(array, order)
+
+
+def to_torch_layout(array: np.ndarray, transposed_conv: bool = False) -> np.ndarray:
+    """The inverse of :func:`to_flax_layout` (for comparing gradients with the official code)."""
+    if array.ndim < 2:
+        return array
+    n = array.ndim
+    order = (n - 2, n - 1, *range(n - 2)) if transposed_conv else (n - 1, n - 2, *range(n - 2))
+    return np.transpose(array, order)
+
+
+def flax_target_for(spec: ModelSpec, key: str, ndim: int) -> FlaxTarget | None:
+    """The resolved Flax leaf (``kernel`` or ``scale`` decided by the tensor's rank)."""
+    target = official_key_to_target(spec, key)
+    return None if target is None else _resolve_weight(target, ndim)
+
+
+def _listing(names) -> str:
+    names = sorted(names)
+    shown = ", ".join(names[:_MAX_LISTED])
+    return shown + (f", ... ({len(names) - _MAX_LISTED} more)" if len(names) > _MAX_LISTED else "")
+
+
+def convert_state_dict(
+    state_dict: Mapping[str, Any], spec: ModelSpec, config: Any
+) -> dict[str, Any]:
+    """Official ``state_dict`` (tensors or numpy arrays) -> ``{'params', 'batch_stats'}``.
+
+    Raises CheckpointError naming every missing, unexpected or mis-shaped key, and
+    keys that alias one tensor in the official model but hold different values.
+    """
+    state_dict = strip_data_parallel(state_dict)
+    expected = {
+        (collection, *path): leaf.shape
+        for collection, tree in spec.variable_shapes(config).items()
+        for path, leaf in traverse_util.flatten_dict(tree).items()
+    }
+    unused = spec.unused_prefixes(config)
+    converted: dict[tuple[str, ...], np.ndarray] = {}
+    source_key: dict[tuple[str, ...], str] = {}
+    unexpected, misshaped, conflicting = [], [], []
+    for key, tensor in state_dict.items():
+        array = _as_numpy(tensor)
+        target = flax_target_for(spec, key, array.ndim)
+        if target is None or key.startswith(unused):
+            continue
+        flat = (target.collection, *target.path)
+        if flat not in expected:
+            unexpected.append(key)
+            continue
+        value = to_flax_layout(array, target.transposed_conv).astype(np.float32)
+        if value.shape != tuple(expected[flat]):
+            misshaped.append(f"{key} {tuple(array.shape)} (expected {_torch_shape(expected[flat], target)})")
+            continue
+        if flat in converted:
+            if not np.array_equal(converted[flat], value):
+                conflicting.append(f"{source_key[flat]} / {key}")
+            continue
+        converted[flat] = value
+        source_key[flat] = key
+    missing = ["/".join(flat) for flat in expected if flat not in converted]
+    problems = []
+    if missing:
+        problems.append(f"{len(missing)} missing: {_listing(missing)}")
+    if unexpected:
+        problems.append(f"{len(unexpected)} unexpected: {_listing(unexpected)}")
+    if misshaped:
+        problems.append(f"{len(misshaped)} mis-shaped: {_listing(misshaped)}")
+    if conflicting:
+        problems.append(f"{len(conflicting)} aliases with different values: {_listing(conflicting)}")
+    if problems:
+        raise CheckpointError(
+            f"checkpoint does not match {spec.name} with {config}: " + "; ".join(problems)
+            + ". Check --model and the architecture options against the checkpoint."
+        )
+    return traverse_util.unflatten_dict(converted)
+
+
+def _torch_shape(flax_shape, target: FlaxTarget) -> tuple[int, ...]:
+    return tuple(to_torch_layout(np.empty(flax_shape, np.uint8), target.transposed_conv).shape)
+
+
+def _as_numpy(tensor: Any) -> np.ndarray:
+    if hasattr(tensor, "detach"):  # a torch tensor
+        return tensor.detach().cpu().numpy()
+    return np.asarray(tensor)
+
+
+def load_torch_state_dict(path: str | Path) -> dict[str, np.ndarray]:
+    """Read an official ``.pth`` with the optional torch dependency."""
+    try:
+        import torch
+    except ImportError:
+        raise CheckpointError(
+            f"reading {path} needs PyTorch: pip install 'selective-jax[torch]', or convert it "
+            "once elsewhere with python -m selective_jax.convert"
+        ) from None
+    try:
+        state = torch.load(str(path), map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path} does not exist") from None
+    except Exception as error:  # torch raises many types for corrupt files
+        raise CheckpointError(f"could not read {path} as a PyTorch checkpoint: {error}") from None
+    for wrapper in ("state_dict", "model"):
+        if isinstance(state, dict) and isinstance(state.get(wrapper), dict):
+            state = state[wrapper]
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path} holds a {type(state).__name__}, not a state_dict")
+    return {k: v.detach().cpu().numpy() for k, v in state.items() if hasattr(v, "detach")}
+
+
+def save_checkpoint(path: str | Path, spec: ModelSpec, config: Any, variables: Mapping) -> None:
+    """Write variables with their model name and config, loadable without torch."""
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "model": spec.name,
+        "config": json.dumps(dataclasses.asdict(config)),
+        "variables": jax.tree_util.tree_map(np.asarray, dict(variables)),
+    }
+    Path(path).write_bytes(serialization.msgpack_serialize(payload))
+
+
+def load_checkpoint(
+    path: str | Path, model: str | None = None, config: Any = None
+) -> tuple[ModelSpec, Any, dict]:
+    """Load a converted checkpoint (``.msgpack``) or an official ``.pth``.
+
+    ``model`` (a registry name) is required for ``.pth`` files and, when given for a
+    converted file, must match it. ``config`` defaults to the one stored in the file
+    (or the model's default for ``.pth``).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    if path.suffix in (".pth", ".pt"):
+        if model is None:
+            raise CheckpointError(f"say which model {path} is for (--model)")
+        spec = get_model_spec(model)
+        config = config or spec.config_cls()
+        return spec, config, convert_state_dict(load_torch_state_dict(path), spec, config)
+    try:
+        payload = serialization.msgpack_restore(path.read_bytes())
+    except Exception as error:
+        raise CheckpointError(f"{path} is not a selective-jax checkpoint ({error})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a selective-jax checkpoint (no {CHECKPOINT_FORMAT} header)")
+    spec = get_model_spec(payload["model"])
+    if model is not None and model != spec.name:
+        raise CheckpointError(f"{path} holds a {spec.name} checkpoint, not {model}")
+    stored = spec.config_cls(**json.loads(payload["config"]))
+    config = config or stored
+    variables = payload["variables"]
+    _check_tree(path, spec, config, variables)
+    return spec, config, variables
+
+
+def _check_tree(path: Path, spec: ModelSpec, config: Any, variables: Mapping) -> None:
+    expected = {
+        k: tuple(v.shape)
+        for k, v in traverse_util.flatten_dict(dict(spec.variable_shapes(config))).items()
+    }
+    found = {k: tuple(np.shape(v)) for k, v in traverse_util.flatten_dict(dict(variables)).items()}
+    if expected != found:
+        missing = ["/".join(k) for k in expected if k not in found]
+        extra = ["/".join(k) for k in found if k not in expected]
+        shaped = ["/".join(k) for k in expected if k in found and expected[k] != found[k]]
+        raise CheckpointError(
+            f"{path} does not fit {spec.name} with {config}: missing {_listing(missing) or 'none'}; "
+            f"unexpected {_listing(extra) or 'none'}; mis-shaped {_listing(shaped) or 'none'}"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m selective_jax.convert",
+        description="Convert an official Selective-Stereo .pth into a selective-jax checkpoint.",
+    )
+    parser.add_argument("input", help="official checkpoint (.pth)")
+    parser.add_argument("output", help="where to write the converted checkpoint (.msgpack)")
+    parser.add_argument("--model", default="selective_raft", help="selective_raft or selective_igev")
+    parser.add_argument(
+        "--arch", default="{}", help='architecture options as JSON, official names, e.g. \'{"n_gru_layers": 2}\''
+    )
+    args = parser.parse_args(argv)
+    try:
+        spec = get_model_spec(args.model)
+        config = spec.config_cls.from_official_args(json.loads(args.arch))
+        variables = convert_state_dict(load_torch_state_dict(args.input), spec, config)
+        save_checkpoint(args.output, spec, config, variables)
+    except (CheckpointError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    n = sum(np.size(v) for v in jax.tree_util.tree_leaves(variables.get("params", {})))
+    print(f"wrote {args.output}: {spec.name}, {n:,} parameters")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

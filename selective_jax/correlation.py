@@ -1,0 +1,70 @@
+"""All-pairs 1D correlation pyramid and its lookup (paper Sec. 3.2, Eq. 2).
+
+Rectified stereo matches along rows only, so the volume is (B, H, W1, W2): every
+left pixel against every right pixel of its row. The pyramid average-pools the last
+axis (kernel 2, stride 2, as ``F.avg_pool2d(corr, [1, 2], stride=[1, 2])``), and
+the lookup takes 2r+1 taps around the current match at every level with linear
+interpolation and zeros outside the row, which is what the official
+``grid_sample(..., align_corners=True)`` on a one-row image computes.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def correlation_volume(fmap1: jax.Array, fmap2: jax.Array) -> jax.Array:
+    """Row-wise all-pairs correlation of NHWC features, divided by sqrt(C), in float32."""
+    if fmap1.shape != fmap2.shape:
+        raise ValueError(f"feature maps differ in shape: {fmap1.shape} vs {fmap2.shape}")
+    dtype = jnp.promote_types(fmap1.dtype, jnp.float32)
+    fmap1 = fmap1.astype(dtype)
+    fmap2 = fmap2.astype(dtype)
+    corr = jnp.einsum(
+        "bhwc,bhvc->bhwv", fmap1, fmap2, precision=jax.lax.Precision.HIGHEST
+    )
+    return corr / jnp.sqrt(jnp.asarray(fmap1.shape[-1], dtype))
+
+
+def pool_last_axis(volume: jax.Array) -> jax.Array:
+    """Average pairs along the last axis, dropping an odd last element (floor mode)."""
+    width = volume.shape[-1] // 2
+    if width == 0:
+        raise ValueError(
+            "the correlation pyramid ran out of width: use fewer corr_levels or wider images"
+        )
+    pairs = volume[..., : 2 * width].reshape(*volume.shape[:-1], width, 2)
+    return pairs.mean(axis=-1)
+
+
+def correlation_pyramid(volume: jax.Array, num_levels: int) -> tuple[jax.Array, ...]:
+    """``num_levels`` volumes, each half as wide in the last axis as the one before."""
+    levels = [volume]
+    for _ in range(num_levels - 1):
+        levels.append(pool_last_axis(levels[-1]))
+    return tuple(levels)
+
+
+def lookup_row(volume: jax.Array, x: jax.Array, radius: int) -> jax.Array:
+    """Sample ``volume[..., x + d]`` for d in -radius..radius, linearly, zeros outside.
+
+    volume: (B, H, W, V); x: (B, H, W) positions in the last axis. Returns
+    (B, H, W, 2*radius + 1). The taps are integer offsets, so all share one
+    interpolation weight: one gather of 2*radius + 2 neighbours serves every tap.
+    """
+    length = volume.shape[-1]
+    x0 = jnp.floor(x)
+    weight = (x - x0)[..., None]
+    index = x0.astype(jnp.int32)[..., None] + jnp.arange(-radius, radius + 2, dtype=jnp.int32)
+    inside = (index >= 0) & (index < length)
+    values = jnp.take_along_axis(volume, jnp.clip(index, 0, length - 1), axis=-1)
+    values = jnp.where(inside, values, 0.0)
+    return values[..., :-1] * (1.0 - weight) + values[..., 1:] * weight
+
+
+def lookup_pyramid(pyramid: tuple[jax.Array, ...], x: jax.Array, radius: int) -> jax.Array:
+    """Taps of every level at ``x / 2**level``, concatenated level by level."""
+    return jnp.concatenate(
+        [lookup_row(level, x / 2**i, radius) for i, level in enumerate(pyramid)], axis=-1
+    )

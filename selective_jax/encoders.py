@@ -1,0 +1,121 @@
+"""Feature and context networks of Selective-RAFT (paper Sec. 3.1).
+
+Both are RAFT-Stereo's residual encoders: a 7x7 stem, three stages of two residual
+blocks (64, 96, 128 channels) and, for the context network, two more stages that give
+the 1/8 and 1/16 levels. Module names follow the official ``state_dict`` keys with
+list indices joined by '_' (``layer1.0.conv1`` -> ``layer1_0/conv1``).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from selective_jax.layers import Dtype, conv, frozen_batch_norm, instance_norm
+
+NORMS = ("instance", "batch", "none")
+
+
+def _normalize(module: nn.Module, norm: str, name: str, x: jax.Array) -> jax.Array:
+    if norm == "instance":
+        return instance_norm(x)
+    if norm == "batch":
+        return frozen_batch_norm(dtype=module.dtype, name=name)(x)
+    return x
+
+
+class ResidualBlock(nn.Module):
+    """Two 3x3 convs with norm and ReLU, and a 1x1 projection shortcut when the
+    stride or the width changes (official ``ResidualBlock``)."""
+
+    features: int
+    norm: str = "instance"
+    stride: int = 1
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = conv(self.features, 3, self.stride, 1, dtype=self.dtype, name="conv1")(x)
+        y = nn.relu(_normalize(self, self.norm, "norm1", y))
+        y = conv(self.features, 3, 1, 1, dtype=self.dtype, name="conv2")(y)
+        y = nn.relu(_normalize(self, self.norm, "norm2", y))
+        if self.stride != 1 or x.shape[-1] != self.features:
+            x = conv(self.features, 1, self.stride, 0, dtype=self.dtype, name="downsample_0")(x)
+            x = _normalize(self, self.norm, "norm3", x)
+        return nn.relu(x + y)
+
+
+class _ResidualTrunk(nn.Module):
+    """Stem and the three residual stages shared by both encoders (1/2**n_downsample)."""
+
+    norm: str
+    n_downsample: int
+    dtype: Dtype
+
+    def stem_and_stages(self, x: jax.Array) -> jax.Array:
+        ds = self.n_downsample
+        x = conv(64, 7, 1 + (ds > 2), 3, dtype=self.dtype, name="conv1")(x)
+        x = nn.relu(_normalize(self, self.norm, "norm1", x))
+        x = self.stage(x, "layer1", 64, 1)
+        x = self.stage(x, "layer2", 96, 1 + (ds > 1))
+        return self.stage(x, "layer3", 128, 1 + (ds > 0))
+
+    def stage(self, x: jax.Array, name: str, features: int, stride: int) -> jax.Array:
+        x = ResidualBlock(features, self.norm, stride, self.dtype, name=f"{name}_0")(x)
+        return ResidualBlock(features, self.norm, 1, self.dtype, name=f"{name}_1")(x)
+
+
+class FeatureEncoder(_ResidualTrunk):
+    """The feature network (official ``BasicEncoder``): instance norm, 256-d at 1/4."""
+
+    output_dim: int = 256
+    norm: str = "instance"
+    n_downsample: int = 2
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = self.stem_and_stages(x)
+        return conv(self.output_dim, 1, 1, 0, dtype=self.dtype, name="conv2")(x)
+
+
+class ContextEncoder(_ResidualTrunk):
+    """The context network (official ``MultiBasicEncoder``), batch norm.
+
+    Returns, for each of ``num_levels`` levels (1/4, 1/8, 1/16 with n_downsample 2),
+    one map per entry of ``output_dims``: ``output_dims[k][level]`` channels. In the
+    official code entry 0 is the hidden state and entry 1 the context.
+    """
+
+    output_dims: Sequence[Sequence[int]] = ((128, 128, 128), (128, 128, 128))
+    norm: str = "batch"
+    n_downsample: int = 2
+    num_levels: int = 3
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> list[list[jax.Array]]:
+        x = self.stem_and_stages(x)
+        # The official heads are named by the levels of RAFT-Stereo's n_downsample=3.
+        levels = [self.heads(x, "outputs08", 0)]
+        if self.num_levels >= 2:
+            x = self.stage(x, "layer4", 128, 2)
+            levels.append(self.heads(x, "outputs16", 1))
+        if self.num_levels >= 3:
+            x = self.stage(x, "layer5", 128, 2)
+            levels.append(self.heads(x, "outputs32", 2))
+        return levels
+
+    def heads(self, x: jax.Array, name: str, level: int) -> list[jax.Array]:
+        outputs = []
+        for k, dims in enumerate(self.output_dims):
+            features = dims[len(dims) - 1 - level]
+            if level < 2:
+                y = ResidualBlock(128, self.norm, 1, self.dtype, name=f"{name}_{k}_0")(x)
+                outputs.append(conv(features, 3, 1, 1, dtype=self.dtype, name=f"{name}_{k}_1")(y))
+            else:
+                outputs.append(conv(features, 3, 1, 1, dtype=self.dtype, name=f"{name}_{k}")(x))
+        return outputs

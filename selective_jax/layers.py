@@ -1,0 +1,136 @@
+"""Building blocks with PyTorch's numerical semantics, in NHWC.
+
+The official code is PyTorch; these helpers reproduce the exact behaviour of the
+PyTorch layers it uses (explicit symmetric padding, InstanceNorm2d without affine
+parameters, BatchNorm2d in eval mode, ``avg_pool2d`` counting padded zeros,
+``interpolate(mode='bilinear', align_corners=True)``) so that converted official
+weights give the official outputs.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Dtype = Any
+
+NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
+
+
+def conv(
+    features: int,
+    kernel_size: int | Sequence[int] = 3,
+    stride: int | Sequence[int] = 1,
+    padding: int | Sequence[int] | None = None,
+    *,
+    use_bias: bool = True,
+    ndim: int = 2,
+    dtype: Dtype = jnp.float32,
+    name: str | None = None,
+) -> nn.Conv:
+    """``nn.Conv2d`` / ``nn.Conv3d`` with PyTorch's symmetric zero padding.
+
+    ``kernel_size``, ``stride`` and ``padding`` take one int for every spatial axis
+    or one value per axis; ``padding=None`` means ``kernel_size // 2``. Parameters are
+    float32; ``dtype`` is the compute dtype. Built inside a parent's ``@nn.compact``.
+    """
+    kernel = _per_axis(kernel_size, ndim)
+    pad = tuple(k // 2 for k in kernel) if padding is None else _per_axis(padding, ndim)
+    return nn.Conv(
+        features,
+        kernel,
+        strides=_per_axis(stride, ndim),
+        padding=[(p, p) for p in pad],
+        use_bias=use_bias,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        name=name,
+    )
+
+
+def _per_axis(value: int | Sequence[int], ndim: int) -> tuple[int, ...]:
+    if isinstance(value, int):
+        return (value,) * ndim
+    value = tuple(value)
+    if len(value) != ndim:
+        raise ValueError(f"expected {ndim} values, got {value}")
+    return value
+
+
+def instance_norm(x: jax.Array, eps: float = NORM_EPS) -> jax.Array:
+    """``nn.InstanceNorm2d/3d`` (affine=False): per sample and channel over space.
+
+    Statistics are computed in at least float32 whatever the compute dtype.
+    """
+    axes = tuple(range(1, x.ndim - 1))
+    x32 = x.astype(jnp.promote_types(x.dtype, jnp.float32))
+    mean = jnp.mean(x32, axis=axes, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mean), axis=axes, keepdims=True)
+    return ((x32 - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype)
+
+
+def frozen_batch_norm(*, dtype: Dtype = jnp.float32, name: str | None = None) -> nn.BatchNorm:
+    """``nn.BatchNorm2d`` in eval mode. The official training calls ``freeze_bn()``,
+    so 2D batch norm always normalises with its running statistics, while its affine
+    parameters are still trained."""
+    return nn.BatchNorm(
+        use_running_average=True,
+        momentum=0.9,
+        epsilon=NORM_EPS,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        name=name,
+    )
+
+
+def avg_pool(
+    x: jax.Array, window: int, stride: int, padding: int = 0
+) -> jax.Array:
+    """``F.avg_pool2d`` with ``count_include_pad=True`` (its default), NHWC."""
+    return nn.avg_pool(
+        x,
+        (window, window),
+        strides=(stride, stride),
+        padding=((padding, padding), (padding, padding)),
+        count_include_pad=True,
+    )
+
+
+def _align_corners_axis(x: jax.Array, axis: int, size: int) -> jax.Array:
+    """Linear resampling of one axis to ``size`` samples, corners aligned."""
+    in_size = x.shape[axis]
+    if in_size == size:
+        return x
+    if size == 1 or in_size == 1:
+        positions = jnp.zeros((size,), jnp.float32)
+    else:
+        positions = jnp.arange(size, dtype=jnp.float32) * ((in_size - 1) / (size - 1))
+    lower = jnp.clip(jnp.floor(positions).astype(jnp.int32), 0, in_size - 1)
+    upper = jnp.minimum(lower + 1, in_size - 1)
+    frac = positions - lower.astype(jnp.float32)
+    shape = [1] * x.ndim
+    shape[axis] = size
+    frac = frac.reshape(shape).astype(x.dtype)
+    return jnp.take(x, lower, axis=axis) * (1 - frac) + jnp.take(x, upper, axis=axis) * frac
+
+
+def resize_bilinear_align_corners(x: jax.Array, height: int, width: int) -> jax.Array:
+    """``F.interpolate(x, (height, width), mode='bilinear', align_corners=True)``, NHWC."""
+    x = _align_corners_axis(x, 1, height)
+    return _align_corners_axis(x, 2, width)
+
+
+def resize_nearest(x: jax.Array, size: Sequence[int]) -> jax.Array:
+    """``F.interpolate(x, size, mode='nearest')`` over the spatial axes of NHWC / NDHWC.
+
+    PyTorch's legacy 'nearest' picks source index ``floor(i * in / out)``.
+    """
+    for axis, out_size in zip(range(1, x.ndim - 1), size):
+        in_size = x.shape[axis]
+        if in_size != out_size:
+            index = jnp.floor(jnp.arange(out_size) * (in_size / out_size)).astype(jnp.int32)
+            x = jnp.take(x, jnp.minimum(index, in_size - 1), axis=axis)
+    return x

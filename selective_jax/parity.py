@@ -1,0 +1,228 @@
+"""Numerical parity with the official PyTorch code, on reference fixtures.
+
+A fixture is a ``.json`` (meta, the official ``state_dict`` manifest) and an ``.npz``
+beside it (inputs and the official outputs), in the format documented in the
+project's ``tests/fixtures/README.md``. The harness builds the fixture's parameters by
+its seeded rule, loads them through the checkpoint converter, runs the eval forward
+and one training step, and compares every array the port produces::
+
+    python -m selective_jax.parity tests/fixtures/selective_raft.json
+
+It prints one row per array (max abs error, tolerance, pass) and exits 1 if any row
+fails. This is the only place where the official sign convention of Selective-RAFT
+(negative disparity) appears: outputs are converted to it before comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import traverse_util
+
+from selective_jax.convert import convert_state_dict, flax_target_for, to_torch_layout
+from selective_jax.loss import sequence_loss
+from selective_jax.models import ModelSpec, get_model_spec
+
+FORWARD_TOL = 2e-4  # of max(1, max|ref|)
+LOSS_RTOL = 1e-4
+GRAD_NORM_RTOL = 1e-3
+GRAD_TOL = 2e-2  # of max|ref|
+
+
+@dataclasses.dataclass(frozen=True)
+class Fixture:
+    meta: dict
+    manifest: list
+    arrays: Mapping[str, np.ndarray]
+
+    @classmethod
+    def load(cls, json_path: str | Path) -> "Fixture":
+        json_path = Path(json_path)
+        npz_path = json_path.with_suffix(".npz")
+        if not json_path.exists() or not npz_path.exists():
+            raise FileNotFoundError(f"a fixture needs {json_path} and {npz_path}")
+        document = json.loads(json_path.read_text())
+        with np.load(npz_path) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+        return cls(document["meta"], document["manifest"], arrays)
+
+
+def fixture_state_dict(manifest: list, seed: int) -> dict[str, np.ndarray]:
+    """The fixture's parameters, drawn in manifest order by the reference rule."""
+    rng = np.random.default_rng(seed)
+    state: dict[str, np.ndarray] = {}
+    for key, shape, dtype, alias_of in manifest:
+        shape = tuple(shape)
+        if alias_of is not None:
+            value = state[alias_of]
+        elif not dtype.startswith("float"):
+            value = np.zeros(shape, np.int64)
+        elif key.endswith("running_mean"):
+            value = 0.1 * rng.standard_normal(shape)
+        elif key.endswith("running_var"):
+            value = rng.uniform(0.5, 1.5, shape)
+        elif len(shape) >= 2:
+            value = rng.standard_normal(shape) * np.sqrt(2 / np.prod(shape[1:]))
+        elif key.endswith("weight"):
+            value = 1 + 0.1 * rng.standard_normal(shape)
+        else:
+            value = 0.1 * rng.standard_normal(shape)
+        state[key] = value if value.dtype == np.int64 else value.astype(np.float32)
+    return state
+
+
+def nchw(x: jax.Array) -> np.ndarray:
+    """NHWC (or NDHWC) -> PyTorch's channel-first layout."""
+    x = np.asarray(x)
+    return np.moveaxis(x, -1, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class ParityAdapter:
+    """How one model's outputs line up with a fixture's arrays.
+
+    ``forward``: (model, variables, image1, image2, iters) -> {fixture name: array in
+    the official layout and sign}. ``train_loss``: (model, params, other variables,
+    batch, iters) -> scalar loss of the official training step.
+    """
+
+    forward: Callable[..., dict[str, np.ndarray]]
+    train_loss: Callable[..., jax.Array]
+
+
+def _raft_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:
+    out, state = model.apply(
+        variables, image1, image2, iters=iters, test_mode=False, mutable=["intermediates"]
+    )
+    inter = state["intermediates"]
+    step = inter["refinement"]
+    arrays = {
+        "disp_up": -np.asarray(out["disp_preds"])[:, 0],
+        "delta_disp": -np.asarray(step["delta_disp"][0])[:, 0],
+        "lookup0": nchw(step["lookup"][0][0]),
+        "lookup_last": nchw(step["lookup"][0][-1]),
+        "mask_last": nchw(step["mask"][0][-1]),
+        "fmap1": nchw(inter["fmap1"][0]),
+        "fmap2": nchw(inter["fmap2"][0]),
+    }
+    for name in ("net", "inp", "att"):
+        for level, value in enumerate(inter[name][0]):
+            arrays[f"{name}{level}"] = nchw(value)
+    return arrays
+
+
+def _raft_train_loss(model, params, others, batch, iters):
+    out = model.apply(
+        {"params": params, **others}, batch["image1"], batch["image2"], iters=iters, train=True
+    )
+    return sequence_loss(out["disp_preds"], batch["disp"], batch["valid"])[0]
+
+
+ADAPTERS: dict[str, ParityAdapter] = {
+    "selective_raft": ParityAdapter(_raft_forward, _raft_train_loss),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    name: str
+    error: float
+    tolerance: float
+    kind: str
+
+    @property
+    def passed(self) -> bool:
+        return bool(np.isfinite(self.error) and self.error <= self.tolerance)
+
+
+def _forward_row(name: str, port: np.ndarray, ref: np.ndarray) -> Row:
+    if port.shape != ref.shape:
+        return Row(f"{name} (shape {port.shape} vs {ref.shape})", float("inf"), 0.0, "forward")
+    error = float(np.max(np.abs(port.astype(np.float64) - ref)))
+    return Row(name, error, FORWARD_TOL * max(1.0, float(np.max(np.abs(ref)))), "forward")
+
+
+def run_parity(fixture: Fixture) -> list[Row]:
+    """Every comparison the fixture allows, as table rows."""
+    meta = fixture.meta
+    spec: ModelSpec = get_model_spec(meta["model"])
+    adapter = ADAPTERS[spec.name]
+    config = spec.config_cls.from_official_args(meta["arch"])
+    model = spec.build(config)
+    variables = convert_state_dict(fixture_state_dict(fixture.manifest, meta["seed"]), spec, config)
+    variables = jax.tree_util.tree_map(jnp.asarray, variables)
+    arrays = fixture.arrays
+    image1 = jnp.asarray(arrays["image1"][None], jnp.float32)
+    image2 = jnp.asarray(arrays["image2"][None], jnp.float32)
+
+    rows = []
+    port = adapter.forward(model, variables, image1, image2, meta["iters"])
+    for name, value in port.items():
+        if name in arrays:
+            rows.append(_forward_row(name, value, arrays[name]))
+
+    params = variables["params"]
+    others = {k: v for k, v in variables.items() if k != "params"}
+    batch = {
+        "image1": image1,
+        "image2": image2,
+        "disp": jnp.asarray(arrays["disp_gt"][None]),
+        "valid": jnp.asarray(arrays["valid_gt"][None]),
+    }
+    loss, grads = jax.value_and_grad(adapter.train_loss, argnums=1)(
+        model, params, others, batch, meta["train_iters"]
+    )
+    ref_loss = float(arrays["train_loss"])
+    rows.append(Row("train_loss", abs(float(loss) - ref_loss), LOSS_RTOL * abs(ref_loss), "train"))
+    grad_norm = float(jnp.sqrt(sum(jnp.sum(g.astype(jnp.float32) ** 2) for g in jax.tree_util.tree_leaves(grads))))
+    ref_norm = float(arrays["train_grad_norm"])
+    rows.append(Row("train_grad_norm", abs(grad_norm - ref_norm), GRAD_NORM_RTOL * ref_norm, "train"))
+
+    flat_grads = traverse_util.flatten_dict(grads)
+    for name in sorted(k for k in arrays if k.startswith("grad/")):
+        key = name[len("grad/"):]
+        ref = arrays[name]
+        target = flax_target_for(spec, key, ref.ndim)
+        grad = flat_grads.get(target.path) if target is not None else None
+        if grad is None:
+            rows.append(Row(f"{name} (no such parameter)", float("inf"), 0.0, "grad"))
+            continue
+        value = to_torch_layout(np.asarray(grad), target.transposed_conv)
+        error = float(np.max(np.abs(value - ref))) if value.shape == ref.shape else float("inf")
+        rows.append(Row(name, error, GRAD_TOL * float(np.max(np.abs(ref))), "grad"))
+    return rows
+
+
+def format_table(rows: list[Row]) -> str:
+    width = max(len(r.name) for r in rows)
+    lines = [f"{'array':<{width}}  {'max abs error':>13}  {'tolerance':>10}  pass"]
+    for r in rows:
+        lines.append(f"{r.name:<{width}}  {r.error:13.3e}  {r.tolerance:10.3e}  {'yes' if r.passed else 'NO'}")
+    failed = sum(not r.passed for r in rows)
+    lines.append(f"{len(rows) - failed} passed, {failed} failed")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m selective_jax.parity",
+        description="Compare the port with the official code's outputs on a reference fixture.",
+    )
+    parser.add_argument("fixture", help="the fixture's .json (its .npz lies beside it)")
+    args = parser.parse_args(argv)
+    jax.config.update("jax_default_matmul_precision", "highest")
+    rows = run_parity(Fixture.load(args.fixture))
+    print(format_table(rows))
+    return 0 if all(r.passed for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
