@@ -136,6 +136,7 @@ def convert_state_dict(
     converted: dict[tuple[str, ...], np.ndarray] = {}
     source_key: dict[tuple[str, ...], str] = {}
     unexpected, misshaped, conflicting = [], [], []
+    misshaped_targets = set()
     for key, tensor in state_dict.items():
         array = _as_numpy(tensor)
         target = flax_target_for(spec, key, array.ndim)
@@ -148,6 +149,7 @@ def convert_state_dict(
         value = to_flax_layout(array, target.transposed_conv).astype(np.float32)
         if value.shape != tuple(expected[flat]):
             misshaped.append(f"{key} {tuple(array.shape)} (expected {_torch_shape(expected[flat], target)})")
+            misshaped_targets.add(flat)
             continue
         if flat in converted:
             if not np.array_equal(converted[flat], value):
@@ -155,7 +157,9 @@ def convert_state_dict(
             continue
         converted[flat] = value
         source_key[flat] = key
-    missing = ["/".join(flat) for flat in expected if flat not in converted]
+    missing = [
+        "/".join(flat) for flat in expected if flat not in converted and flat not in misshaped_targets
+    ]
     problems = []
     if missing:
         problems.append(f"{len(missing)} missing: {_listing(missing)}")

@@ -150,24 +150,33 @@ def _forward_row(name: str, port: np.ndarray, ref: np.ndarray) -> Row:
     return Row(name, error, FORWARD_TOL * max(1.0, float(np.max(np.abs(ref)))), "forward")
 
 
-def run_parity(fixture: Fixture) -> list[Row]:
-    """Every comparison the fixture allows, as table rows."""
+def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> list[Row]:
+    """Every comparison the fixture allows, as table rows.
+
+    ``dtype="float64"`` (needs ``jax_enable_x64``) runs the port in double precision:
+    its distance to the official float32 outputs should then equal the official
+    code's own float32-vs-float64 distance, which the fixture records.
+    ``train=False`` skips the training step.
+    """
     meta = fixture.meta
     spec: ModelSpec = get_model_spec(meta["model"])
     adapter = ADAPTERS[spec.name]
-    config = spec.config_cls.from_official_args(meta["arch"])
+    config = spec.config_cls.from_official_args(meta["arch"], dtype=dtype)
+    real = jnp.float64 if dtype == "float64" else jnp.float32
     model = spec.build(config)
     variables = convert_state_dict(fixture_state_dict(fixture.manifest, meta["seed"]), spec, config)
-    variables = jax.tree_util.tree_map(jnp.asarray, variables)
+    variables = jax.tree_util.tree_map(lambda a: jnp.asarray(a, real), variables)
     arrays = fixture.arrays
-    image1 = jnp.asarray(arrays["image1"][None], jnp.float32)
-    image2 = jnp.asarray(arrays["image2"][None], jnp.float32)
+    image1 = jnp.asarray(arrays["image1"][None], real)
+    image2 = jnp.asarray(arrays["image2"][None], real)
 
     rows = []
     port = adapter.forward(model, variables, image1, image2, meta["iters"])
     for name, value in port.items():
         if name in arrays:
             rows.append(_forward_row(name, value, arrays[name]))
+    if not train:
+        return rows
 
     params = variables["params"]
     others = {k: v for k, v in variables.items() if k != "params"}
@@ -201,11 +210,18 @@ def run_parity(fixture: Fixture) -> list[Row]:
     return rows
 
 
-def format_table(rows: list[Row]) -> str:
+def format_table(rows: list[Row], official_noise: Mapping[str, float] | None = None) -> str:
+    """The parity table; ``official_noise`` (the fixture's float32-vs-float64 distances)
+    adds a column that shows how far the official code is from itself."""
+    official_noise = official_noise or {}
     width = max(len(r.name) for r in rows)
-    lines = [f"{'array':<{width}}  {'max abs error':>13}  {'tolerance':>10}  pass"]
+    lines = [f"{'array':<{width}}  {'max abs error':>13}  {'tolerance':>10}  {'official f32-f64':>16}  pass"]
     for r in rows:
-        lines.append(f"{r.name:<{width}}  {r.error:13.3e}  {r.tolerance:10.3e}  {'yes' if r.passed else 'NO'}")
+        noise = official_noise.get(r.name)
+        noise_text = f"{noise:16.3e}" if noise is not None else f"{'':16}"
+        lines.append(
+            f"{r.name:<{width}}  {r.error:13.3e}  {r.tolerance:10.3e}  {noise_text}  {'yes' if r.passed else 'NO'}"
+        )
     failed = sum(not r.passed for r in rows)
     lines.append(f"{len(rows) - failed} passed, {failed} failed")
     return "\n".join(lines)
@@ -217,10 +233,18 @@ def main(argv: list[str] | None = None) -> int:
         description="Compare the port with the official code's outputs on a reference fixture.",
     )
     parser.add_argument("fixture", help="the fixture's .json (its .npz lies beside it)")
+    parser.add_argument(
+        "--float64",
+        action="store_true",
+        help="run the eval forward in float64 and compare with the official float32 outputs",
+    )
     args = parser.parse_args(argv)
     jax.config.update("jax_default_matmul_precision", "highest")
-    rows = run_parity(Fixture.load(args.fixture))
-    print(format_table(rows))
+    if args.float64:
+        jax.config.update("jax_enable_x64", True)
+    fixture = Fixture.load(args.fixture)
+    rows = run_parity(fixture, "float64" if args.float64 else "float32", train=not args.float64)
+    print(format_table(rows, fixture.meta.get("float32_vs_float64_max_abs")))
     return 0 if all(r.passed for r in rows) else 1
 
 

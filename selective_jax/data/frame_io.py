@@ -80,7 +80,12 @@ def write_pfm(path: str, array: np.ndarray, *, little_endian: bool = True) -> No
 
 def _imread(path: str, flags: int) -> np.ndarray:
     _require_file(path)
-    image = cv2.imread(path, flags)
+    with open(path, "rb") as f:
+        encoded = f.read()
+    # libjpeg decodes a cut-off JPEG with a grey bottom and only a warning: require the end marker.
+    if encoded[:2] == b"\xff\xd8" and b"\xff\xd9" not in encoded[-64:]:
+        raise DatasetError(f"{path}: truncated JPEG (no end-of-image marker)")
+    image = cv2.imdecode(np.frombuffer(encoded, np.uint8), flags)
     if image is None or image.size == 0:
         raise DatasetError(f"{path}: cannot decode image (truncated or not an image file)")
     return image

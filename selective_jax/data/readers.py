@@ -208,7 +208,7 @@ def kitti(root: str, split: str | None = None, *, year: int) -> FolderSource:
     root = _check_root(dataset, root)
     split = _split(dataset, split, (_TRAINING, _TEST))
     left_dir, right_dir, disp_dir = ("colored_0", "colored_1", "disp_occ") if year == 2012 else ("image_2", "image_3", "disp_occ_0")
-    pattern = f"{split}/{left_dir}/*_10.png"
+    pattern = f"{'training' if split == 'training' else 'testing'}/{left_dir}/*_10.png"
     records = []
     for left in _glob(root, pattern):
         right = _require(dataset, _replace_dir(left, left_dir, right_dir))
@@ -223,7 +223,7 @@ def eth3d(root: str, split: str | None = None) -> FolderSource:
     """ETH3D two-view: ``im0``/``im1`` with ``disp0GT.pfm`` (inf = unknown) and ``mask0nocc.png``.
 
     Official ``ETH3D``: sparse augmentor, disparity read as dense PFM (valid where |d| < 1024).
-    Training samples carry ``nocc`` (mask0nocc == 255), which the official evaluation ANDs in.
+    Samples carry ``nocc`` (mask0nocc == 255; 0 on the test split), which the official evaluation ANDs in.
     """
     dataset = "eth3d"
     root = _check_root(dataset, root)
@@ -241,7 +241,7 @@ def eth3d(root: str, split: str | None = None) -> FolderSource:
         records.append(PairRecord(f"{dataset}/{_rel(root, left)}", left, right, disp, nocc))
     if not records:
         raise _no_pairs(dataset, root, pattern)
-    return FolderSource(dataset, records, frame_io.read_disp_pfm_dense, sparse=True, with_nocc=split == "training")
+    return FolderSource(dataset, records, frame_io.read_disp_pfm_dense, sparse=True, with_nocc=True)
 
 
 def middlebury(root: str, split: str | None = None, *, year: str) -> FolderSource:
@@ -301,7 +301,7 @@ def middeval3(root: str, split: str | None = None, *, resolution: str) -> Folder
     """MiddEval3 at full (F), half (H) or quarter (Q) resolution.
 
     Official ``Middlebury(split='MiddEval3')``: sparse; ``disp0GT.pfm`` with ``mask0nocc.png == 255``
-    as the valid mask (``readDispMiddlebury``); training samples also carry it as ``nocc``.
+    as the valid mask (``readDispMiddlebury``); samples also carry it as ``nocc`` (0 on the test split).
     ``root`` is the Middlebury folder holding ``MiddEval3/``.
     """
     dataset = f"middeval3_{resolution}"
@@ -321,7 +321,7 @@ def middeval3(root: str, split: str | None = None, *, resolution: str) -> Folder
         records.append(PairRecord(f"{dataset}/{_rel(root, left)}", left, right, disp, nocc))
     if not records:
         raise _no_pairs(dataset, root, pattern, "middeval3")
-    return FolderSource(dataset, records, frame_io.read_disp_middeval3, sparse=True, with_nocc=split == "training")
+    return FolderSource(dataset, records, frame_io.read_disp_middeval3, sparse=True, with_nocc=True)
 
 
 def sintel(root: str, split: str | None = None, *, passes: tuple[str, ...] = ("clean", "final")) -> FolderSource:

@@ -1,0 +1,69 @@
+"""Per-pair disparity metrics, as the official Selective-Stereo evaluation computes them.
+
+Every function takes ``pred`` and ``gt`` (H, W) disparities in pixels and ``valid`` (H, W),
+boolean or float (a pixel counts where ``valid >= 0.5``, the official rule), and
+returns one float over the valid pixels:
+
+* :func:`epe`: end-point error, the mean absolute disparity error in pixels.
+* :func:`bad_fraction`: the fraction (0 to 1, not percent) of pixels whose error is
+  strictly greater than a threshold. :func:`d1` (> 3 px, the official KITTI and Scene
+  Flow "D1"), :func:`bad1` (> 1 px, the official ETH3D number) and :func:`bad2`
+  (> 2 px, the official Middlebury number) fix the threshold.
+
+With no valid pixel every metric is NaN. Dataset-specific masks (the official code
+also drops ground truth at or above 192 px for KITTI and Scene Flow, or occluded
+pixels for ETH3D and Middlebury) are the caller's: fold them into ``valid``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+D1_THRESHOLD = 3.0
+
+
+def _errors(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    pred, gt, valid = np.asarray(pred), np.asarray(gt), np.asarray(valid)
+    if not pred.shape == gt.shape == valid.shape:
+        raise ValueError(
+            f"pred, gt and valid must have one shape, got {pred.shape}, {gt.shape}, {valid.shape}"
+        )
+    mask = valid >= 0.5
+    return np.abs(pred[mask].astype(np.float64) - gt[mask].astype(np.float64))
+
+
+def epe(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    """Mean absolute disparity error over the valid pixels, in pixels."""
+    errors = _errors(pred, gt, valid)
+    return float(errors.mean()) if errors.size else float("nan")
+
+
+def bad_fraction(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, threshold: float) -> float:
+    """Fraction of valid pixels whose absolute error exceeds ``threshold`` pixels."""
+    errors = _errors(pred, gt, valid)
+    return float(np.mean(errors > threshold)) if errors.size else float("nan")
+
+
+def d1(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    """Fraction of valid pixels off by more than 3 px."""
+    return bad_fraction(pred, gt, valid, D1_THRESHOLD)
+
+
+def bad1(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    """Fraction of valid pixels off by more than 1 px."""
+    return bad_fraction(pred, gt, valid, 1.0)
+
+
+def bad2(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    """Fraction of valid pixels off by more than 2 px."""
+    return bad_fraction(pred, gt, valid, 2.0)
+
+
+def pair_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict[str, float]:
+    """All four metrics of one pair: ``{"epe", "d1", "bad1", "bad2"}`` (fractions, not percent)."""
+    return {
+        "epe": epe(pred, gt, valid),
+        "d1": d1(pred, gt, valid),
+        "bad1": bad1(pred, gt, valid),
+        "bad2": bad2(pred, gt, valid),
+    }

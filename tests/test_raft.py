@@ -1,0 +1,197 @@
+"""Selective-RAFT: parity with the official code, architecture options, shape checks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from selective_jax import parity
+from selective_jax.config import ConfigError, SelectiveRAFTConfig
+from selective_jax.convert import convert_state_dict
+from selective_jax.correlation import correlation_pyramid, correlation_volume, lookup_pyramid
+from selective_jax.models import SELECTIVE_RAFT
+from selective_jax.raft import SelectiveRAFT
+
+FIXTURE = Path(__file__).parent / "fixtures" / "selective_raft.json"
+
+
+@pytest.fixture(scope="module")
+def raft_fixture():
+    return parity.Fixture.load(FIXTURE)
+
+
+@pytest.fixture(scope="module")
+def parity_rows(raft_fixture):
+    return parity.run_parity(raft_fixture)
+
+
+def test_every_parity_row_passes(parity_rows):
+    failed = [row for row in parity_rows if not row.passed]
+    assert not failed, parity.format_table(parity_rows)
+
+
+def test_parity_covers_every_array_the_model_produces(parity_rows, raft_fixture):
+    compared = {row.name for row in parity_rows}
+    produced = {
+        k for k in raft_fixture.arrays if k not in ("image1", "image2", "disp_gt", "valid_gt")
+    }
+    assert produced <= compared
+
+
+def test_parity_detects_a_wrong_parameter(raft_fixture):
+    """The harness is not vacuous: perturbing one official tensor breaks the forward rows."""
+    manifest = raft_fixture.manifest
+    state = parity.fixture_state_dict(manifest, raft_fixture.meta["seed"])
+    state["update_block.disp_head.conv2.bias"] = state["update_block.disp_head.conv2.bias"] + 0.5
+    config = SelectiveRAFTConfig.from_official_args(raft_fixture.meta["arch"])
+    variables = convert_state_dict(state, SELECTIVE_RAFT, config)
+    image1 = jnp.asarray(raft_fixture.arrays["image1"][None], jnp.float32)
+    image2 = jnp.asarray(raft_fixture.arrays["image2"][None], jnp.float32)
+    arrays = parity._raft_forward(SelectiveRAFT(config), variables, image1, image2, 2)
+    ref = raft_fixture.arrays["delta_disp"][:2]
+    assert np.max(np.abs(arrays["delta_disp"] - ref)) > 0.4
+
+
+def test_trainable_parameter_count():
+    shapes = SELECTIVE_RAFT.variable_shapes(SelectiveRAFTConfig())
+    count = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(shapes["params"]))
+    assert count == 11_654_706
+
+
+def test_fixture_arch_is_the_default_config(raft_fixture):
+    assert SelectiveRAFTConfig.from_official_args(raft_fixture.meta["arch"]) == SelectiveRAFTConfig()
+
+
+def _lowered_size(iters: int) -> int:
+    model = SelectiveRAFT(SelectiveRAFTConfig())
+    image = jnp.zeros((1, 32, 32, 3))
+    variables = SELECTIVE_RAFT.variable_shapes(SelectiveRAFTConfig())
+
+    def forward(variables, image1, image2):
+        return model.apply(variables, image1, image2, iters=iters, test_mode=True)
+
+    return len(jax.jit(forward).lower(variables, image, image).as_text())
+
+
+def test_iterations_are_a_scan_not_an_unrolled_loop():
+    size4, size32 = _lowered_size(4), _lowered_size(32)
+    # An unrolled loop would grow by ~28 update blocks (hundreds of kB of HLO).
+    assert size32 < 1.02 * size4, (size4, size32)
+
+
+@pytest.fixture(scope="module")
+def tiny_variables():
+    config = SelectiveRAFTConfig()
+    model = SelectiveRAFT(config)
+    image = jnp.zeros((1, 32, 64, 3))
+    return model, model.init(jax.random.PRNGKey(0), image, image, iters=1)
+
+
+def test_test_mode_equals_last_training_prediction(tiny_variables):
+    model, variables = tiny_variables
+    rng = np.random.default_rng(0)
+    image1 = jnp.asarray(rng.uniform(0, 255, (1, 32, 64, 3)), jnp.float32)
+    image2 = jnp.asarray(np.roll(np.asarray(image1), -3, axis=2))
+    final = model.apply(variables, image1, image2, iters=3, test_mode=True)
+    sequence = model.apply(variables, image1, image2, iters=3)["disp_preds"]
+    assert sequence.shape == (3, 1, 32, 64)
+    assert final.shape == (1, 32, 64)
+    np.testing.assert_allclose(final, sequence[-1], atol=1e-5)
+
+
+def test_disp_init_is_where_the_first_lookup_happens(tiny_variables):
+    """With ``disp_init`` d, the first iteration samples the correlation at x - d."""
+    model, variables = tiny_variables
+    rng = np.random.default_rng(1)
+    image1 = jnp.asarray(rng.uniform(0, 255, (1, 32, 64, 3)), jnp.float32)
+    image2 = jnp.asarray(rng.uniform(0, 255, (1, 32, 64, 3)), jnp.float32)
+    disp_init = jnp.asarray(rng.uniform(0, 6, (1, 8, 16)), jnp.float32)
+    _, state = model.apply(
+        variables, image1, image2, iters=1, test_mode=True, disp_init=disp_init,
+        mutable=["intermediates"],
+    )
+    inter = state["intermediates"]
+    pyramid = correlation_pyramid(
+        correlation_volume(inter["fmap1"][0], inter["fmap2"][0]), model.config.corr_levels
+    )
+    x = jnp.arange(16, dtype=jnp.float32) - disp_init
+    expected = lookup_pyramid(pyramid, x, model.config.corr_radius)
+    np.testing.assert_allclose(inter["refinement"]["lookup"][0][0], expected, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="disp_init must have shape"):
+        model.apply(variables, image1, image2, iters=1, disp_init=jnp.zeros((1, 4, 4)))
+
+
+@pytest.mark.parametrize(
+    "shape1, shape2, message",
+    [
+        ((1, 32, 64, 3), (1, 32, 48, 3), "differ in shape"),
+        ((1, 40, 64, 3), (1, 40, 64, 3), "not divisible by 16"),
+        ((1, 32, 64), (1, 32, 64), "NHWC RGB"),
+        ((1, 32, 64, 1), (1, 32, 64, 1), "NHWC RGB"),
+    ],
+)
+def test_bad_input_shapes_are_refused(tiny_variables, shape1, shape2, message):
+    model, variables = tiny_variables
+    with pytest.raises(ValueError, match=message):
+        model.apply(variables, jnp.zeros(shape1), jnp.zeros(shape2), iters=1)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"n_gru_layers": 1},
+        {"n_gru_layers": 2, "corr_levels": 2, "corr_radius": 3},
+        {"n_downsample": 3, "hidden_dim": 64, "small_kernel_size": 3, "large_kernel_size": 5},
+    ],
+)
+def test_architecture_options_build_and_run(options):
+    config = SelectiveRAFTConfig(**options)
+    model = SelectiveRAFT(config)
+    size = 2 * SELECTIVE_RAFT.size_multiple(config)
+    image = jnp.full((1, size, size, 3), 128.0)
+    variables = model.init(jax.random.PRNGKey(0), image, image, iters=1)
+    out = model.apply(variables, image, image, iters=2)["disp_preds"]
+    assert out.shape == (2, 1, size, size)
+    assert np.all(np.isfinite(out))
+    kernel = variables["params"]["refinement"]["update_block"]["encoder"]["convc1"]["kernel"]
+    assert kernel.shape[2] == config.corr_levels * (2 * config.corr_radius + 1)
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"n_gru_layers": 4}, "n_gru_layers"),
+        ({"hidden_dim": 100}, "multiple of 16"),
+        ({"small_kernel_size": 2}, "odd"),
+        ({"dtype": "int8"}, "dtype"),
+    ],
+)
+def test_invalid_configs_are_refused(options, message):
+    with pytest.raises(ConfigError, match=message):
+        SelectiveRAFTConfig(**options)
+
+
+def test_fixture_manifest_matches_the_model_with_one_gru_level(raft_fixture):
+    """With n_gru_layers=1 the official block never runs gru04: its checkpoint tensors
+    (for the 1-level input width) are accepted and dropped, the rest must fit."""
+    config = SelectiveRAFTConfig(n_gru_layers=1)
+    expected = SELECTIVE_RAFT.variable_shapes(config)
+    assert "gru04" not in expected["params"]["refinement"]["update_block"]
+    assert "gru08" not in expected["params"]["refinement"]["update_block"]
+    state = {
+        k: v
+        for k, v in parity.fixture_state_dict(raft_fixture.manifest, 0).items()
+        if not k.startswith(("update_block.gru08.", "update_block.gru16."))
+    }
+    variables = convert_state_dict(state, SELECTIVE_RAFT, config)
+    assert "gru04" not in variables["params"]["refinement"]["update_block"]
+
+
+def test_config_json_round_trip():
+    config = SelectiveRAFTConfig(n_gru_layers=2, dtype="bfloat16")
+    assert SelectiveRAFTConfig(**json.loads(json.dumps(config.__dict__))) == config
