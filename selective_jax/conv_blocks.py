@@ -16,6 +16,8 @@ training and updates its running averages.
 
 from __future__ import annotations
 
+import itertools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -25,6 +27,79 @@ from selective_jax.layers import NORM_EPS, Dtype, conv, frozen_batch_norm, insta
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU()'s default negative slope
 BN_MOMENTUM = 0.1  # PyTorch's: running = (1 - momentum) * running + momentum * batch
 NORMS = ("batch", "instance", "none")
+
+
+class ConvTranspose(nn.Module):
+    """``nn.ConvTranspose2d`` / ``nn.ConvTranspose3d`` with PyTorch's ``padding``.
+
+    PyTorch's output, of size ``(in - 1) * stride - 2 * padding + kernel_size``, is
+    the input dilated by the stride, padded by ``kernel_size - 1 - padding`` and
+    correlated with the spatially flipped kernel. The kernel is stored flipped, in the
+    layout of Flax's ``nn.ConvTranspose`` (``transpose_kernel=False``): (*k, in, out).
+
+    Computed as ``stride ** ndim`` stride-1 convolutions, one per output phase (the
+    output pixels ``stride * m + r``), each with the taps of the kernel that meet
+    input pixels, interleaved: the same sums as the dilated form without multiplying
+    the inserted zeros, and without input-dilated convolutions, which XLA:CPU runs
+    on a slow path.
+    """
+
+    features: int
+    kernel_size: int = 4
+    stride: int = 2
+    padding: int = 1
+    use_bias: bool = True
+    ndim: int = 2
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, s, p, nd = self.kernel_size, self.stride, self.padding, self.ndim
+        if k < s or (k - 2 * p) % s or not 0 <= p <= k - 1:
+            raise ValueError(
+                f"transposed conv with kernel {k}, stride {s}, padding {p} is not supported: "
+                f"needs kernel >= stride, 0 <= padding < kernel and (kernel - 2 * padding) "
+                f"divisible by the stride"
+            )
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (k,) * nd + (x.shape[-1], self.features), jnp.float32
+        )
+        x, kernel = x.astype(self.dtype), kernel.astype(self.dtype)
+        sizes = x.shape[1:-1]
+        # Phase r of an axis: output pixels s*m + r take kernel taps j0, j0 + s, ...
+        # from input pixels m + offset, m + offset + 1, ... (dilated-form padding k-1-p).
+        dilated_pad = k - 1 - p
+        first_tap = [(dilated_pad - r) % s for r in range(s)]
+        offset = [(r + first_tap[r] - dilated_pad) // s for r in range(s)]
+        taps = [len(range(first_tap[r], k, s)) for r in range(s)]
+        per_phase = [((n - 1) * s - 2 * p + k) // s for n in sizes]
+        pad_lo = max(0, -min(offset))
+        pads = [
+            (pad_lo, max(0, max(m + offset[r] + taps[r] - 1 for r in range(s)) - n))
+            for n, m in zip(sizes, per_phase)
+        ]
+        x = jnp.pad(x, [(0, 0), *pads, (0, 0)])
+        spatial = "DHW"[-nd:]
+        numbers = (f"N{spatial}C", f"{spatial}IO", f"N{spatial}C")
+        outputs = []
+        for phase in itertools.product(range(s), repeat=nd):
+            window = tuple(
+                slice(pad_lo + offset[r], pad_lo + offset[r] + m + taps[r] - 1)
+                for r, m in zip(phase, per_phase)
+            )
+            sub_kernel = kernel[tuple(slice(first_tap[r], None, s) for r in phase)]
+            outputs.append(
+                jax.lax.conv_general_dilated(x[(slice(None), *window)], sub_kernel, (1,) * nd, "VALID",
+                                             dimension_numbers=numbers)
+            )
+        # (s**nd, B, *m, C) -> (B, m0, s, m1, s, ..., C) -> (B, s*m0, s*m1, ..., C)
+        batch, channels = x.shape[0], self.features
+        y = jnp.stack(outputs).reshape((s,) * nd + (batch, *per_phase, channels))
+        order = [nd] + [a for d in range(nd) for a in (nd + 1 + d, d)] + [2 * nd + 1]
+        y = y.transpose(order).reshape(batch, *(m * s for m in per_phase), channels)
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros, (channels,), jnp.float32).astype(self.dtype)
+        return y
 
 
 def conv_transpose(
@@ -37,28 +112,9 @@ def conv_transpose(
     ndim: int = 2,
     dtype: Dtype = jnp.float32,
     name: str | None = None,
-) -> nn.ConvTranspose:
-    """``nn.ConvTranspose2d`` / ``nn.ConvTranspose3d`` with PyTorch's ``padding``.
-
-    PyTorch's output size is ``(in - 1) * stride - 2 * padding + kernel_size``: the
-    input dilated by the stride, padded by ``kernel_size - 1 - padding`` on each side
-    and correlated with the spatially flipped kernel, which is what Flax computes with
-    ``transpose_kernel=True``. The kernel is stored as (*k, out, in).
-    """
-    if padding > kernel_size - 1:
-        raise ValueError(f"padding {padding} must be below the kernel size {kernel_size}")
-    pad = kernel_size - 1 - padding
-    return nn.ConvTranspose(
-        features,
-        (kernel_size,) * ndim,
-        strides=(stride,) * ndim,
-        padding=[(pad, pad)] * ndim,
-        use_bias=use_bias,
-        transpose_kernel=True,
-        dtype=dtype,
-        param_dtype=jnp.float32,
-        name=name,
-    )
+) -> ConvTranspose:
+    """A :class:`ConvTranspose`, with the argument order of :func:`layers.conv`."""
+    return ConvTranspose(features, kernel_size, stride, padding, use_bias, ndim, dtype, name=name)
 
 
 class BatchNorm3d(nn.Module):

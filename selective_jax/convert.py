@@ -8,7 +8,8 @@ message that names them.
 Key mapping: the ``module.`` prefix that ``nn.DataParallel`` leaves is stripped; list
 indices join the preceding name (``layer1.0.conv1`` -> ``layer1_0/conv1``); ``weight``
 is a conv ``kernel`` (2D+ tensors: (O, I, *k) -> (*k, I, O); transposed convs
-(I, O, *k) -> (*k, O, I)) or a norm ``scale`` (1D); ``running_mean``/``running_var``
+(I, O, *k) -> (*k, I, O) with the spatial axes flipped, the layout of Flax's
+``nn.ConvTranspose`` with its default ``transpose_kernel=False``) or a norm ``scale`` (1D); ``running_mean``/``running_var``
 go to ``batch_stats`` as ``mean``/``var``; ``num_batches_tracked`` is dropped.
 
 Command line::
@@ -30,6 +31,7 @@ import jax
 import numpy as np
 from flax import serialization, traverse_util
 
+from selective_jax.mobilenet import is_backbone_module, timm_key_to_official
 from selective_jax.models import ModelSpec, get_model_spec
 
 CHECKPOINT_FORMAT = "selective-jax/1"
@@ -89,12 +91,16 @@ def _resolve_weight(target: FlaxTarget, ndim: int) -> FlaxTarget:
 
 
 def to_flax_layout(array: np.ndarray, transposed_conv: bool = False) -> np.ndarray:
-    """PyTorch (O, I, *k) -> Flax (*k, I, O); for transposed convs (I, O, *k) -> (*k, O, I)."""
+    """PyTorch (O, I, *k) -> Flax (*k, I, O); for transposed convs (I, O, *k) -> (*k, I, O)
+    with the kernel flipped in space: PyTorch's transposed conv correlates the dilated
+    input with the flipped kernel, Flax's (``transpose_kernel=False``) with the kernel
+    as stored."""
     if array.ndim < 2:
         return array
     spatial = tuple(range(2, array.ndim))
-    order = (*spatial, 0, 1) if transposed_conv else (*spatial, 1, 0)
-    return np.transpose(array, order)
+    if transposed_conv:
+        return np.transpose(np.flip(array, spatial), (*spatial, 0, 1))
+    return np.transpose(array, (*spatial, 1, 0))
 
 
 def to_torch_layout(array: np.ndarray, transposed_conv: bool = False) -> np.ndarray:
@@ -102,8 +108,9 @@ def to_torch_layout(array: np.ndarray, transposed_conv: bool = False) -> np.ndar
     if array.ndim < 2:
         return array
     n = array.ndim
-    order = (n - 2, n - 1, *range(n - 2)) if transposed_conv else (n - 1, n - 2, *range(n - 2))
-    return np.transpose(array, order)
+    if transposed_conv:
+        return np.flip(np.transpose(array, (n - 2, n - 1, *range(n - 2))), tuple(range(2, n)))
+    return np.transpose(array, (n - 1, n - 2, *range(n - 2)))
 
 
 def flax_target_for(spec: ModelSpec, key: str, ndim: int) -> FlaxTarget | None:
@@ -269,6 +276,52 @@ def _check_tree(path: Path, spec: ModelSpec, config: Any, variables: Mapping) ->
             f"{path} does not fit {spec.name} with {config}: missing {_listing(missing) or 'none'}; "
             f"unexpected {_listing(extra) or 'none'}; mis-shaped {_listing(shaped) or 'none'}"
         )
+
+
+def load_backbone(variables: Mapping, state_dict: Mapping[str, Any]) -> dict:
+    """Load an ImageNet ``mobilenetv2_100`` state dict (timm's key names) into the
+    MobileNetV2 backbone of Selective-IGEV alone: the official training starts from it.
+
+    ``variables`` are the model's (e.g. from ``init``); the result is a copy with every
+    backbone leaf (``feature/conv_stem``, ``feature/bn1``, ``feature/block*``, params
+    and batch statistics) replaced and every other leaf kept. The last stage and the
+    classification head (``blocks.6``, ``conv_head``, ``bn2``, ``classifier``), which
+    the official feature network drops, are ignored. Raises CheckpointError naming
+    missing, unexpected and mis-shaped keys.
+    """
+    spec = get_model_spec("selective_igev")
+    flat = traverse_util.flatten_dict(dict(variables))
+    backbone = {path for path in flat if path[1:2] == ("feature",) and is_backbone_module(path[2])}
+    if not backbone:
+        raise CheckpointError("these variables have no Selective-IGEV feature backbone")
+    loaded: dict[tuple[str, ...], np.ndarray] = {}
+    unexpected, misshaped, misshaped_targets = [], [], set()
+    for key, tensor in strip_data_parallel(state_dict).items():
+        official = timm_key_to_official(key)
+        array = _as_numpy(tensor)
+        target = None if official is None else flax_target_for(spec, official, array.ndim)
+        if target is None:
+            continue
+        path = (target.collection, *target.path)
+        if path not in backbone:
+            unexpected.append(key)
+            continue
+        value = to_flax_layout(array, target.transposed_conv).astype(np.float32)
+        expected = tuple(np.shape(flat[path]))
+        if value.shape != expected:
+            misshaped.append(f"{key} {tuple(array.shape)} (expected {_torch_shape(expected, target)})")
+            misshaped_targets.add(path)
+            continue
+        loaded[path] = value
+    missing = ["/".join(p) for p in sorted(backbone) if p not in loaded and p not in misshaped_targets]
+    problems = [
+        f"{len(names)} {what}: {_listing(names)}"
+        for what, names in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped))
+        if names
+    ]
+    if problems:
+        raise CheckpointError("not a mobilenetv2_100 state dict for the backbone: " + "; ".join(problems))
+    return traverse_util.unflatten_dict({**flat, **loaded})
 
 
 def main(argv: list[str] | None = None) -> int:

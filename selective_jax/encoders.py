@@ -49,19 +49,24 @@ class ResidualBlock(nn.Module):
 
 
 class _ResidualTrunk(nn.Module):
-    """Stem and the three residual stages shared by both encoders (1/2**n_downsample)."""
+    """Stem and the three residual stages shared by both encoders (1/2**n_downsample).
+
+    ``widths`` are the stages' channels, the official (64, 96, 128) by default.
+    """
 
     norm: str
     n_downsample: int
     dtype: Dtype
+    widths: Sequence[int]
 
     def stem_and_stages(self, x: jax.Array) -> jax.Array:
         ds = self.n_downsample
-        x = conv(64, 7, 1 + (ds > 2), 3, dtype=self.dtype, name="conv1")(x)
+        w1, w2, w3 = self.widths
+        x = conv(w1, 7, 1 + (ds > 2), 3, dtype=self.dtype, name="conv1")(x)
         x = nn.relu(_normalize(self, self.norm, "norm1", x))
-        x = self.stage(x, "layer1", 64, 1)
-        x = self.stage(x, "layer2", 96, 1 + (ds > 1))
-        return self.stage(x, "layer3", 128, 1 + (ds > 0))
+        x = self.stage(x, "layer1", w1, 1)
+        x = self.stage(x, "layer2", w2, 1 + (ds > 1))
+        return self.stage(x, "layer3", w3, 1 + (ds > 0))
 
     def stage(self, x: jax.Array, name: str, features: int, stride: int) -> jax.Array:
         x = ResidualBlock(features, self.norm, stride, self.dtype, name=f"{name}_0")(x)
@@ -75,6 +80,7 @@ class FeatureEncoder(_ResidualTrunk):
     norm: str = "instance"
     n_downsample: int = 2
     dtype: Dtype = jnp.float32
+    widths: Sequence[int] = (64, 96, 128)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -95,6 +101,7 @@ class ContextEncoder(_ResidualTrunk):
     n_downsample: int = 2
     num_levels: int = 3
     dtype: Dtype = jnp.float32
+    widths: Sequence[int] = (64, 96, 128)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> list[list[jax.Array]]:
@@ -102,10 +109,10 @@ class ContextEncoder(_ResidualTrunk):
         # The official heads are named by the levels of RAFT-Stereo's n_downsample=3.
         levels = [self.heads(x, "outputs08", 0)]
         if self.num_levels >= 2:
-            x = self.stage(x, "layer4", 128, 2)
+            x = self.stage(x, "layer4", self.widths[-1], 2)
             levels.append(self.heads(x, "outputs16", 1))
         if self.num_levels >= 3:
-            x = self.stage(x, "layer5", 128, 2)
+            x = self.stage(x, "layer5", self.widths[-1], 2)
             levels.append(self.heads(x, "outputs32", 2))
         return levels
 
@@ -114,7 +121,7 @@ class ContextEncoder(_ResidualTrunk):
         for k, dims in enumerate(self.output_dims):
             features = dims[len(dims) - 1 - level]
             if level < 2:
-                y = ResidualBlock(128, self.norm, 1, self.dtype, name=f"{name}_{k}_0")(x)
+                y = ResidualBlock(self.widths[-1], self.norm, 1, self.dtype, name=f"{name}_{k}_0")(x)
                 outputs.append(conv(features, 3, 1, 1, dtype=self.dtype, name=f"{name}_{k}_1")(y))
             else:
                 outputs.append(conv(features, 3, 1, 1, dtype=self.dtype, name=f"{name}_{k}")(x))

@@ -14,8 +14,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.config import SelectiveRAFTConfig
-from selective_jax import raft
+from selective_jax.config import SelectiveIGEVConfig, SelectiveRAFTConfig
+from selective_jax import igev, raft
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +74,46 @@ SELECTIVE_RAFT = ModelSpec(
     unused_prefixes=_raft_unused,
 )
 
-MODELS: dict[str, ModelSpec] = {SELECTIVE_RAFT.name: SELECTIVE_RAFT}
+
+
+def _igev_unused(config: SelectiveIGEVConfig) -> tuple[str, ...]:
+    # The hourglass's last transposed conv builds a BatchNorm3d it never applies; the
+    # context network always builds all three levels but computes n_gru_layers; with
+    # one GRU level the update block never calls gru04.
+    unused = ["cost_agg.conv1_up.bn."]
+    if config.n_gru_layers < 3:
+        unused += ["cnet.layer5.", "cnet.outputs16."]
+    if config.n_gru_layers < 2:
+        unused += ["cnet.layer4.", "cnet.outputs08.", "update_block.gru04."]
+    return tuple(unused)
+
+
+SELECTIVE_IGEV = ModelSpec(
+    name="selective_igev",
+    config_cls=SelectiveIGEVConfig,
+    build=igev.SelectiveIGEV,
+    size_multiple=igev.size_multiple,
+    module_prefixes={"update_block": ("refinement", "update_block")},
+    key_renames=(
+        (r"\.downsample\.1\.", ".norm3."),
+        # The shared context encoder names its heads by Selective-RAFT's levels, one
+        # step coarser than IGEV's (applied in this order, each name moves once).
+        (r"^cnet\.outputs16\.", "cnet.outputs32."),
+        (r"^cnet\.outputs08\.", "cnet.outputs16."),
+        (r"^cnet\.outputs04\.", "cnet.outputs08."),
+        # IGEV's motion encoder calls its disparity convs convd*, RAFT's convf*.
+        (r"^update_block\.encoder\.convd", "update_block.encoder.convf"),
+    ),
+    transposed_convs=(
+        r"feature\.deconv(32_16|16_8|8_4)\.conv1\.conv",
+        r"spx_2(_gru)?\.conv1\.conv",
+        r"spx(_gru)?\.0",
+        r"cost_agg\.conv[123]_up\.conv",
+    ),
+    unused_prefixes=_igev_unused,
+)
+
+MODELS: dict[str, ModelSpec] = {SELECTIVE_RAFT.name: SELECTIVE_RAFT, SELECTIVE_IGEV.name: SELECTIVE_IGEV}
 
 
 def get_model_spec(name: str) -> ModelSpec:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 from pathlib import Path
@@ -126,8 +127,54 @@ def _raft_train_loss(model, params, others, batch, iters):
     return sequence_loss(out["disp_preds"], batch["disp"], batch["valid"])[0]
 
 
+def _parity_jit(fn: Callable) -> Callable:
+    """``jax.jit`` for a parity forward (op-by-op dispatch of the 3D aggregation is slow).
+
+    On CPU it compiles with XLA's Eigen convolutions instead of its default YNNPACK
+    kernels, whose float32 accumulation is less accurate (a 3x3, 128-channel conv of
+    values ~50: max error 1.6e-4 against 2.5e-4; PyTorch's CPU kernels 0.7e-4). The
+    fixture's 2e-4 tolerance on the tanh hidden states, whose pre-activations reach
+    ~400, needs it. This chooses arithmetic only: ``--float64`` is the exactness check.
+    """
+    options = {"xla_cpu_experimental_ynn_fusion_type": ""} if jax.default_backend() == "cpu" else None
+    return jax.jit(fn, compiler_options=options)
+
+
+def _igev_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:
+    apply = _parity_jit(functools.partial(model.apply, iters=iters, test_mode=False, mutable=["intermediates"]))
+    out, state = apply(variables, image1, image2)
+    inter = state["intermediates"]
+    step = inter["refinement"]
+    arrays = {
+        "init_disp_up": np.asarray(out["init_disp"])[:, None],
+        "disp_up": np.asarray(out["disp_preds"])[:, 0],
+        "delta_disp": np.asarray(step["delta_disp"][0])[:, 0],
+        "lookup0": nchw(step["lookup"][0][0]),
+        "lookup_last": nchw(step["lookup"][0][-1]),
+        "mask_last": nchw(step["mask_feat"][0][-1]),
+    }
+    for name in ("stem_2x", "match_left", "match_right", "gwc_volume", "geo_volume"):
+        arrays[name] = nchw(inter[name][0])
+    for name in ("feature_left", "net", "inp", "att"):
+        for level, value in enumerate(inter[name][0]):
+            arrays[f"{name}{level}"] = nchw(value)
+    return arrays
+
+
+def _igev_train_loss(model, params, others, batch, iters):
+    # Training mode updates the 3D batch norms' running averages; the loss ignores them.
+    # Differentiated, so a nested jit: compiled with the default options.
+    apply = jax.jit(functools.partial(model.apply, iters=iters, train=True, mutable=["batch_stats"]))
+    out, _ = apply({"params": params, **others}, batch["image1"], batch["image2"])
+    return sequence_loss(
+        out["disp_preds"], batch["disp"], batch["valid"], init_disp=out["init_disp"],
+        max_disp=model.config.max_disp,
+    )[0]
+
+
 ADAPTERS: dict[str, ParityAdapter] = {
     "selective_raft": ParityAdapter(_raft_forward, _raft_train_loss),
+    "selective_igev": ParityAdapter(_igev_forward, _igev_train_loss),
 }
 
 

@@ -125,7 +125,11 @@ class SelectiveRAFT(nn.Module):
 
         # Instance norm is per sample, so both views go through the encoder as one batch.
         fmaps = FeatureEncoder(
-            output_dim=256, n_downsample=cfg.n_downsample, dtype=dtype, name="fnet"
+            output_dim=cfg.feature_dim,
+            n_downsample=cfg.n_downsample,
+            dtype=dtype,
+            widths=cfg.encoder_dims,
+            name="fnet",
         )(jnp.concatenate([image1, image2], axis=0))
         fmap1, fmap2 = fmaps[:batch], fmaps[batch:]
         self.sow("intermediates", "fmap1", fmap1)
@@ -138,6 +142,7 @@ class SelectiveRAFT(nn.Module):
             n_downsample=cfg.n_downsample,
             num_levels=CONTEXT_LEVELS,
             dtype=dtype,
+            widths=cfg.encoder_dims,
             name="cnet",
         )(image1)
         net = tuple(jnp.tanh(hidden) for hidden, _ in levels)
@@ -169,6 +174,7 @@ class SelectiveRAFT(nn.Module):
             split_rngs={"params": False},
             in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast),
             length=iters,
+            unroll=iters if cfg.unroll_iterations else 1,
         )
         mask0 = jnp.zeros(
             (batch, height, width, 9 * cfg.downsample_factor**2), dtype

@@ -57,12 +57,12 @@ def add_legend(
     margin = max(4, text_height // 2 + 2)
     bar_width = max(8, height // 40)
     bar_top = margin + text_height + margin
-    bar_bottom = height - margin
+    bar_bottom = height - margin - text_height // 2  # room for the lowest label, centred on its tick
     if bar_bottom - bar_top < 2 * text_height:
         raise ValueError(f"a picture {height} px high is too small for a legend")
     label_width = max(cv2.getTextSize(label, _FONT, scale, thickness)[0][0] for _, label in ticks)
     title_width = cv2.getTextSize(title, _FONT, scale, thickness)[0][0]
-    width = max(margin + bar_width + margin + label_width, title_width) + margin
+    width = max(margin + bar_width + margin + label_width, margin + title_width) + margin
     strip = np.zeros((height, width, 3), np.uint8)
 
     column = np.linspace(vmax, vmin, bar_bottom - bar_top)[:, None]
@@ -70,14 +70,13 @@ def add_legend(
         np.repeat(column, bar_width, axis=1), vmin, vmax, colormap
     )
     white = (255, 255, 255)
-    cv2.putText(strip, title, (0, margin + text_height), _FONT, scale, white, thickness, cv2.LINE_AA)
+    cv2.putText(strip, title, (margin, margin + text_height), _FONT, scale, white, thickness, cv2.LINE_AA)
     for value, label in ticks:
         fraction = (vmax - value) / (vmax - vmin)
         y = int(round(bar_top + fraction * (bar_bottom - bar_top - 1)))
         x = margin + bar_width
         cv2.line(strip, (x, y), (x + margin // 2, y), white, 1)
-        baseline = int(np.clip(y + text_height // 2, text_height, height - 1))
-        cv2.putText(strip, label, (x + margin, baseline), _FONT, scale, white, thickness, cv2.LINE_AA)
+        cv2.putText(strip, label, (x + margin, y + text_height // 2), _FONT, scale, white, thickness, cv2.LINE_AA)
     return np.concatenate([picture, strip], axis=1)
 
 

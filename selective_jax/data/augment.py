@@ -18,6 +18,10 @@ import numpy as np
 from selective_jax.data.errors import DatasetError
 from selective_jax.data.frame_io import DENSE_MAX_DISPARITY
 
+# As the official augmentor: the data workers are the parallelism, so OpenCV runs single-threaded
+# in each (its own thread pool would oversubscribe the cores the workers already fill).
+cv2.setNumThreads(0)
+
 
 @dataclasses.dataclass(frozen=True)
 class AugmentConfig:

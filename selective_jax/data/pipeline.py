@@ -79,6 +79,7 @@ def make_train_iterator(
     gamma: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0),
     yjitter: bool = True,
     worker_buffer_size: int = 2,
+    read_options: grain.ReadOptions | None = None,
 ) -> grain.DataLoaderIterator:
     """An iterator of training batches ``{left, right, disp, valid}`` with a leading batch axis.
 
@@ -90,7 +91,10 @@ def make_train_iterator(
     samples come out for any ``worker_count``; how they are grouped into batches depends on
     it (each grain worker batches the records it reads), so resume with the same count. The
     augmentation options are the official training arguments (``--spatial_scale``,
-    ``--saturation_range``, ``--img_gamma``, ``not --noyjitter``).
+    ``--saturation_range``, ``--img_gamma``, ``not --noyjitter``). ``read_options`` sets each
+    worker's source-reading threads and read-ahead; the default (4 threads, 4 batches ahead)
+    bounds memory, where grain's own (16 threads, 500 records: gigabytes of decoded pairs per
+    worker) would not.
     """
     if augment not in AUGMENT_KINDS:
         raise DatasetError(f"augment must be one of {AUGMENT_KINDS}, got {augment!r}")
@@ -119,5 +123,6 @@ def make_train_iterator(
         operations=[TrainingSample(augment, config), grain.transforms.Batch(batch_size, drop_remainder=True)],
         worker_count=worker_count,
         worker_buffer_size=worker_buffer_size,
+        read_options=read_options or grain.ReadOptions(num_threads=4, prefetch_buffer_size=4 * batch_size),
     )
     return iter(loader)

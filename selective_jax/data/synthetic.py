@@ -27,8 +27,9 @@ class _Layer:
     b: float
     c: float
     shape: str  # "all", "ellipse", "rectangle" or "triangle"
-    params: tuple  # shape parameters, see _covers
-    texture: np.ndarray  # (H, W + max_disp + margin, 3) float32, column j is u = j - _PAD
+    params: tuple  # (cx, cy, rx, ry, cos, sin[, triangle vertex angles])
+    row0: int  # the layer lies in rows row0 .. row0 + texture rows; its texture covers them
+    texture: np.ndarray  # (rows, W + max_disp + margin, 3) float32, column j is u = j - _PAD
 
     def disparity(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         return self.a + self.b * u + self.c * y
@@ -38,33 +39,34 @@ class _Layer:
         return (x_right + self.a + self.c * y) / (1.0 - self.b)
 
     def covers(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
-        inside_texture = (u >= 1 - _PAD) & (u <= self.texture.shape[1] - _PAD - 2)
-        if self.shape == "all":
-            return inside_texture
-        cx, cy, rx, ry, cos, sin = self.params[:6]
-        du, dy = u - cx, y - cy
-        p = du * cos + dy * sin
-        q = dy * cos - du * sin
-        if self.shape == "ellipse":
-            inside = (p / rx) ** 2 + (q / ry) ** 2 <= 1.0
-        elif self.shape == "rectangle":
-            inside = (np.abs(p) <= rx) & (np.abs(q) <= ry)
-        else:  # triangle with vertices at the given polar angles, radius rx
-            vertex_angles = self.params[6]
-            vx = rx * np.cos(vertex_angles)
-            vy = rx * np.sin(vertex_angles)
-            inside = np.ones(np.broadcast(p, q).shape, bool)
-            for i in range(3):
-                x0, y0, x1, y1 = vx[i], vy[i], vx[(i + 1) % 3], vy[(i + 1) % 3]
-                inside &= (x1 - x0) * (q - y0) - (y1 - y0) * (p - x0) >= 0
-        return inside & inside_texture
+        """Whether (u, y) lies on the layer; u and y are (H, W) grids whose row r has y = r."""
+        out = np.zeros(u.shape, bool)
+        r0, r1 = self.row0, self.row0 + self.texture.shape[0]
+        u, y = u[r0:r1], y[r0:r1]
+        inside = (u >= 1 - _PAD) & (u <= self.texture.shape[1] - _PAD - 2)
+        if self.shape != "all":
+            cx, cy, rx, ry, cos, sin = self.params[:6]
+            du, dy = u - cx, y - cy
+            p = du * cos + dy * sin
+            q = dy * cos - du * sin
+            if self.shape == "ellipse":
+                inside &= (p / rx) ** 2 + (q / ry) ** 2 <= 1.0
+            elif self.shape == "rectangle":
+                inside &= (np.abs(p) <= rx) & (np.abs(q) <= ry)
+            else:  # triangle with vertices at the given polar angles, radius rx
+                vx, vy = rx * np.cos(self.params[6]), rx * np.sin(self.params[6])
+                for i in range(3):
+                    x0, y0, x1, y1 = vx[i], vy[i], vx[(i + 1) % 3], vy[(i + 1) % 3]
+                    inside &= (x1 - x0) * (q - y0) - (y1 - y0) * (p - x0) >= 0
+        out[r0:r1] = inside
+        return out
 
     def sample(self, u: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """Texture colour at continuous column u on integer rows, linear in u (in float, exactly,
         where cv2.remap would snap u to a 1/32 px grid)."""
         col = u + _PAD
         c0 = np.floor(col).astype(np.int64)
-        r = rows.astype(np.int64)
+        r = rows.astype(np.int64) - self.row0
         frac = (col - c0)[:, None]
         return self.texture[r, c0] * (1 - frac) + self.texture[r, c0 + 1] * frac
 
@@ -102,7 +104,7 @@ def _layers(rng: np.random.Generator, height: int, width: int, max_disp: float) 
     texture_width = width + int(np.ceil(max_disp)) + 2 * _PAD + 4
     half_diagonal = 0.5 * float(np.hypot(height, width + max_disp))
     background = _plane(rng, rng.uniform(0.05, 0.2) * max_disp, width / 2, height / 2, half_diagonal, True)
-    layers = [_Layer(*background, "all", (), _texture(rng, height, texture_width))]
+    layers = [_Layer(*background, "all", (), 0, _texture(rng, height, texture_width))]
     for _ in range(int(rng.integers(2, 7))):
         size = min(height, width)
         rx, ry = rng.uniform(0.08, 0.35, size=2) * size
@@ -112,8 +114,10 @@ def _layers(rng: np.random.Generator, height: int, width: int, max_disp: float) 
         params: tuple = (cx, cy, rx, ry, np.float32(np.cos(angle)), np.float32(np.sin(angle)))
         if shape == "triangle":
             params += (rng.uniform(0, 2 * np.pi) + np.array([0, 2 * np.pi / 3, 4 * np.pi / 3]) + rng.uniform(-0.4, 0.4, 3),)
-        plane = _plane(rng, rng.uniform(0.25, 0.8) * max_disp, cx, cy, max(rx, ry), rng.random() < 0.5)
-        layers.append(_Layer(*plane, shape, params, _texture(rng, height, texture_width)))
+        reach = float(np.hypot(rx, ry))  # bounds every shape's extent from its centre
+        plane = _plane(rng, rng.uniform(0.25, 0.8) * max_disp, cx, cy, reach, rng.random() < 0.5)
+        row0, row1 = max(0, int(np.floor(cy - reach))), min(height, int(np.ceil(cy + reach)) + 1)
+        layers.append(_Layer(*plane, shape, params, row0, _texture(rng, row1 - row0, texture_width)))
     return layers
 
 
@@ -134,8 +138,9 @@ def _render_left(layers: list[_Layer], index: np.ndarray) -> np.ndarray:
     height, width = index.shape
     image = np.zeros((height, width, 3), np.float32)
     for k, layer in enumerate(layers):
-        where = index == k
-        image[where] = layer.texture[:, _PAD:_PAD + width][where]
+        r0, r1 = layer.row0, layer.row0 + layer.texture.shape[0]
+        where = index[r0:r1] == k
+        image[r0:r1][where] = layer.texture[:, _PAD:_PAD + width][where]
     return np.round(image).astype(np.uint8)
 
 

@@ -1,0 +1,441 @@
+"""Training: the official recipe (optimizer, schedule, loss), data-parallel over a mesh,
+and a workdir that resumes exactly.
+
+``train_step(state, batch)`` is a pure function, jitted once with explicit shardings:
+the global batch is split across every device on the mesh's ``data`` axis and the
+state is replicated. Metrics stay on the device until a log step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import flax.linen as nn
+import grain
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+import tqdm
+from flax.training import train_state
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from tensorboardX import SummaryWriter
+
+from selective_jax.convert import load_checkpoint
+from selective_jax.data.mixtures import build_mixture
+from selective_jax.data.pipeline import make_train_iterator
+from selective_jax.data.readers import build_dataset
+from selective_jax.data.synthetic import SyntheticStereo
+from selective_jax.loss import sequence_loss
+from selective_jax.models import ModelSpec, get_model_spec
+
+BATCH_KEYS = ("left", "right", "disp", "valid")
+
+
+class NonFiniteError(RuntimeError):
+    """A non-finite loss or gradient; the run stops, keeping the last good checkpoint."""
+
+
+def onecycle_schedule(
+    max_lr: float,
+    total_steps: int,
+    pct_start: float = 0.01,
+    div_factor: float = 25.0,
+    final_div_factor: float = 1e4,
+) -> optax.Schedule:
+    """PyTorch's ``OneCycleLR(anneal_strategy='linear', cycle_momentum=False)`` exactly.
+
+    The official training builds it with ``total_steps = num_steps + 100``. The rate
+    rises linearly from max_lr / div_factor at step 0 to max_lr at step
+    ``pct_start * total_steps - 1``, then falls linearly to
+    max_lr / div_factor / final_div_factor at step ``total_steps - 1``.
+    (``optax.linear_onecycle_schedule`` has different phase boundaries.)
+    """
+    initial = max_lr / div_factor
+    final = initial / final_div_factor
+    warmup_end = float(pct_start * total_steps) - 1
+    last = float(total_steps - 1)
+
+    def schedule(step):
+        step = jnp.asarray(step, jnp.float32)
+        rising = initial + (max_lr - initial) * step / warmup_end
+        # Measured from the end, so float32 keeps its precision down to the last step.
+        falling = final + (max_lr - final) * (last - step) / (last - warmup_end)
+        return jnp.where(step <= warmup_end, rising, falling)
+
+    return schedule
+
+
+def make_optimizer(
+    schedule: optax.Schedule, weight_decay: float = 1e-5, clip_norm: float = 1.0
+) -> optax.GradientTransformation:
+    """The official optimizer: ``clip_grad_norm_(1.0)`` then ``AdamW(eps=1e-8)``.
+
+    PyTorch's AdamW decays every parameter (biases and norm scales too), as here.
+    """
+    return optax.chain(
+        optax.clip_by_global_norm(clip_norm),
+        optax.adamw(schedule, b1=0.9, b2=0.999, eps=1e-8, weight_decay=weight_decay),
+    )
+
+
+class TrainState(train_state.TrainState):
+    """Parameters, optimizer state and batch statistics; ``bad_step`` is the first step
+    whose loss or gradient was non-finite (-1 while all are finite). From that step on
+    the state no longer changes, so nothing non-finite is ever saved."""
+
+    batch_stats: Any = None
+    bad_step: jax.Array = None
+
+
+def create_train_state(
+    model: nn.Module,
+    variables: Mapping[str, Any],
+    optimizer: optax.GradientTransformation,
+) -> TrainState:
+    return TrainState.create(
+        apply_fn=model.apply,
+        params=variables["params"],
+        batch_stats=variables.get("batch_stats", {}),
+        tx=optimizer,
+        bad_step=jnp.asarray(-1, jnp.int32),
+    )
+
+
+def train_step(
+    state: TrainState,
+    batch: Mapping[str, jax.Array],
+    *,
+    train_iters: int,
+    schedule: optax.Schedule,
+    max_disp: float = 192.0,
+) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One optimizer step on the official sequence loss. Pure; jit it once."""
+
+    def loss_fn(params):
+        out, updates = state.apply_fn(
+            {"params": params, "batch_stats": state.batch_stats},
+            batch["left"],
+            batch["right"],
+            iters=train_iters,
+            train=True,
+            mutable=["batch_stats"],
+        )
+        loss, metrics = sequence_loss(
+            out["disp_preds"], batch["disp"], batch["valid"],
+            init_disp=out.get("init_disp"), max_disp=max_disp,
+        )
+        return loss, (metrics, updates.get("batch_stats", state.batch_stats))
+
+    (loss, (metrics, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    grad_norm = optax.global_norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & (state.bad_step < 0)
+    updated = state.apply_gradients(grads=grads, batch_stats=batch_stats)
+    # A non-finite step freezes the state (and remembers where) instead of writing NaNs.
+    frozen = state.replace(bad_step=jnp.where(state.bad_step < 0, state.step, state.bad_step))
+    new_state = jax.tree_util.tree_map(
+        lambda new, old: jnp.where(finite, new, old), updated, frozen
+    )
+    metrics = dict(metrics, loss=loss, grad_norm=grad_norm, learning_rate=schedule(state.step))
+    return new_state, metrics
+
+
+@dataclasses.dataclass
+class Trainer:
+    """Holds the mesh, the shardings and the jitted step for one run."""
+
+    spec: ModelSpec
+    model_config: Any
+    train_iters: int
+    schedule: optax.Schedule
+    max_disp: float = 192.0
+    mesh: Mesh = None
+
+    def __post_init__(self):
+        self.model = self.spec.build(self.model_config)
+        if self.mesh is None:
+            self.mesh = Mesh(np.asarray(jax.devices()), ("data",))
+        self.replicated = NamedSharding(self.mesh, P())
+        self.data_sharding = NamedSharding(self.mesh, P("data"))
+        step = functools.partial(
+            train_step, train_iters=self.train_iters, schedule=self.schedule, max_disp=self.max_disp
+        )
+        self.step = jax.jit(
+            step,
+            in_shardings=(self.replicated, self.data_sharding),
+            out_shardings=(self.replicated, self.replicated),
+            donate_argnums=0,
+        )
+
+    def replicate(self, tree):
+        return jax.device_put(tree, self.replicated)
+
+    def global_batch(self, local_batch: Mapping[str, np.ndarray]) -> dict[str, jax.Array]:
+        """This process's share of the batch -> one array sharded over every device."""
+        n_devices = self.mesh.devices.size
+        global_size = local_batch["left"].shape[0] * jax.process_count()
+        if global_size % n_devices:
+            raise ValueError(
+                f"the global batch ({global_size}) must divide over {n_devices} devices"
+            )
+        return {
+            key: jax.make_array_from_process_local_data(
+                self.data_sharding, np.asarray(local_batch[key], np.float32)
+            )
+            for key in BATCH_KEYS
+        }
+
+
+def make_predictor(model: nn.Module, iters: int) -> Callable:
+    """A jitted test-mode forward: (variables, left, right) -> (B, H, W) disparity."""
+
+    @jax.jit
+    def predict(variables, left, right):
+        return model.apply(variables, left, right, iters=iters, test_mode=True)
+
+    return predict
+
+
+def disparity_errors(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, max_disp: float = 192.0):
+    """End-point error and D1 (> 3 px) of one pair over valid pixels with |gt| < max_disp."""
+    mask = (valid >= 0.5) & (np.abs(gt) < max_disp)
+    if not mask.any():
+        return float("nan"), float("nan")
+    error = np.abs(pred - gt)[mask]
+    return float(error.mean()), float((error > 3.0).mean())
+
+
+def validate(predict: Callable, variables, samples, max_disp: float = 192.0) -> dict[str, float]:
+    """Mean per-pair EPE and D1 over ``samples`` (dicts of left/right/disp/valid)."""
+    epes, d1s = [], []
+    for sample in samples:
+        pred = predict(
+            variables,
+            jnp.asarray(sample["left"][None], jnp.float32),
+            jnp.asarray(sample["right"][None], jnp.float32),
+        )
+        epe, d1 = disparity_errors(np.asarray(pred[0]), sample["disp"], sample["valid"], max_disp)
+        epes.append(epe)
+        d1s.append(d1)
+    return {"epe": float(np.nanmean(epes)), "d1": float(np.nanmean(d1s))}
+
+
+def mean_metrics(history: list[Mapping[str, jax.Array]]) -> dict[str, float]:
+    """Fetch accumulated per-step metrics from the device (once) and average them."""
+    fetched = jax.device_get(history)
+    return {key: float(np.mean([m[key] for m in fetched])) for key in fetched[0]}
+
+
+def write_json(path: Path, payload: Mapping[str, Any]) -> None:
+    path.write_text(json.dumps(payload, indent=2, sort_keys=True))
+
+
+class Throughput:
+    """Steps per second between log steps."""
+
+    def __init__(self):
+        self.time = time.perf_counter()
+        self.step = None
+
+    def rate(self, step: int) -> float:
+        now = time.perf_counter()
+        rate = float("nan") if self.step is None else (step - self.step) / (now - self.time)
+        self.time, self.step = now, step
+        return rate
+
+
+def model_config_from(spec: ModelSpec, config) -> Any:
+    return spec.config_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.arch.items()})
+
+
+def initial_variables(spec: ModelSpec, model_config, config) -> dict:
+    """Fresh parameters (seeded), or ``config.init_from``: a converted checkpoint, an
+    official ``.pth`` or another run's workdir (its newest checkpoint)."""
+    model = spec.build(model_config)
+    multiple = spec.size_multiple(model_config)
+    image = jnp.zeros((1, 2 * multiple, 2 * multiple, 3), jnp.float32)
+    init = jax.jit(lambda rng: model.init(rng, image, image, iters=1, test_mode=True))
+    variables = init(jax.random.PRNGKey(config.seed))
+    if not config.init_from:
+        return variables
+    source = Path(config.init_from)
+    if source.is_dir():
+        restored = restore_variables(source, variables)
+    else:
+        _, _, restored = load_checkpoint(source, model=spec.name, config=model_config)
+    return jax.tree_util.tree_map(jnp.asarray, dict(restored))
+
+
+def checkpoint_manager(workdir: Path, config) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=config.keep_checkpoints, enable_async_checkpointing=True, create=True
+    )
+    return ocp.CheckpointManager(workdir.absolute() / "checkpoints", options=options)
+
+
+def restore_variables(workdir: Path, like: Mapping[str, Any]) -> dict:
+    """Parameters and batch statistics of another run's newest checkpoint."""
+    with ocp.CheckpointManager(Path(workdir).absolute() / "checkpoints") as manager:
+        step = manager.latest_step()
+        if step is None:
+            raise FileNotFoundError(f"init_from={workdir} holds no checkpoint")
+        restored = manager.restore(
+            step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(partial_restore=True, item={
+                "params": like["params"], "batch_stats": like.get("batch_stats", {})}))
+        )
+    return dict(restored["state"])
+
+
+def train_source(config):
+    """The training data of a config: the synthetic generator or a recipe's mixture."""
+    data = config.data
+    if data.source == "synthetic":
+        return SyntheticStereo(data.num_pairs, data.height, data.width, seed=config.seed, max_disp=data.max_disp)
+    return build_mixture(data.source, dict(data.roots))
+
+
+def validation_samples(config) -> list[dict]:
+    """The held-out pairs validated at ``eval_every`` steps and before and after training."""
+    val = config.validation
+    if val.dataset == "synthetic":
+        data = config.data
+        source = SyntheticStereo(val.num_pairs, val.height, val.width, seed=config.seed + 10_000, max_disp=data.max_disp)
+    else:
+        root = val.root or config.data.roots.get(val.root_key, "")
+        if not root:
+            raise ValueError(
+                f"validation on {val.dataset} needs its folder: --config.validation.root=DIR "
+                f"or --config.data.roots.{val.root_key}=DIR"
+            )
+        source = build_dataset(val.dataset, root, val.split or None)
+    count = len(source) if val.num_pairs <= 0 else min(val.num_pairs, len(source))
+    return [source[i] for i in range(count)]
+
+
+def train_and_evaluate(config, workdir: str | Path, until_step: int | None = None) -> dict[str, float]:
+    """Train by ``config`` in ``workdir``, resuming from its newest checkpoint if any.
+
+    ``until_step`` stops this process after that step (with a checkpoint), e.g. to fit
+    a scheduler's time limit; running again continues the same run. Returns the
+    validation end-point error before and (once the run is complete) after training.
+    """
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    spec = get_model_spec(config.model)
+    model_config = model_config_from(spec, config)
+    if config.batch_size % jax.process_count():
+        raise ValueError(f"batch_size {config.batch_size} must divide over {jax.process_count()} processes")
+    schedule = onecycle_schedule(config.lr, config.num_steps + 100)
+    trainer = Trainer(spec, model_config, config.train_iters, schedule, config.max_disp)
+    optimizer = make_optimizer(schedule, config.weight_decay, config.clip_norm)
+    variables = initial_variables(spec, model_config, config)
+    state = trainer.replicate(create_train_state(trainer.model, variables, optimizer))
+    iterator = make_train_iterator(
+        train_source(config),
+        batch_size=config.batch_size // jax.process_count(),
+        crop_size=tuple(config.data.crop_size),
+        augment=config.data.augment,
+        seed=config.seed,
+        worker_count=config.data.worker_count,
+        spatial_scale=tuple(config.data.spatial_scale),
+        saturation_range=tuple(config.data.saturation_range),
+        gamma=tuple(config.data.gamma),
+        yjitter=config.data.yjitter,
+    )
+    manager = checkpoint_manager(workdir, config)
+    start = manager.latest_step() or 0
+    if start:
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state)
+        restored = manager.restore(
+            start,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), data=grain.checkpoint.CheckpointRestore(iterator)
+            ),
+        )
+        state = restored["state"]
+    is_main = jax.process_index() == 0
+    writer = SummaryWriter(str(workdir / "tensorboard")) if is_main else None
+    predict = make_predictor(trainer.model, config.valid_iters)
+    samples = validation_samples(config)
+    summary_path = workdir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    if "epe_before" not in summary:
+        before = validate(predict, _eval_variables(state), samples, config.max_disp)
+        summary.update(epe_before=before["epe"], d1_before=before["d1"])
+        if is_main:
+            write_json(summary_path, summary)
+    if is_main:
+        print(f"{spec.name}: steps {start}..{config.num_steps}, validation EPE before training "
+              f"{summary['epe_before']:.3f}")
+
+    history: list = []
+    speed = Throughput()
+    stop = config.num_steps if until_step is None else min(until_step, config.num_steps)
+    progress = tqdm.tqdm(range(start, stop), initial=start, total=config.num_steps,
+                         disable=not is_main, dynamic_ncols=True)
+    for step in progress:
+        state, metrics = trainer.step(state, trainer.global_batch(next(iterator)))
+        history.append(metrics)
+        done = step + 1
+        last = done == stop
+        if done % config.log_every == 0 or last:
+            _stop_if_non_finite(state, manager, workdir)
+            means = mean_metrics(history)
+            history = []
+            means["steps_per_second"] = speed.rate(done)
+            progress.set_postfix(loss=f"{means['loss']:.3f}", epe=f"{means['epe']:.3f}")
+            if writer:
+                for key, value in means.items():
+                    writer.add_scalar(f"train/{key}", value, done)
+        if done % config.checkpoint_every == 0 or last:
+            _stop_if_non_finite(state, manager, workdir)
+            manager.save(done, args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(iterator)))
+        if config.eval_every and done % config.eval_every == 0 and done < config.num_steps:
+            result = validate(predict, _eval_variables(state), samples, config.max_disp)
+            if writer:
+                writer.add_scalar("validation/epe", result["epe"], done)
+                writer.add_scalar("validation/d1", result["d1"], done)
+                _log_prediction(writer, predict, _eval_variables(state), samples[0], done)
+    manager.wait_until_finished()
+    manager.close()
+    if stop < config.num_steps:
+        return summary
+    after = validate(predict, _eval_variables(state), samples, config.max_disp)
+    summary.update(epe_after=after["epe"], d1_after=after["d1"], steps=config.num_steps)
+    if writer:
+        writer.add_scalar("validation/epe", after["epe"], config.num_steps)
+        writer.add_scalar("validation/d1", after["d1"], config.num_steps)
+        writer.close()
+        write_json(summary_path, summary)
+        print(f"validation EPE before training {summary['epe_before']:.3f}, after {after['epe']:.3f} "
+              f"(D1 {summary['d1_before']:.3f} -> {after['d1']:.3f}); workdir {workdir}")
+    return summary
+
+
+def _eval_variables(state: TrainState) -> dict:
+    return {"params": state.params, "batch_stats": state.batch_stats}
+
+
+def _stop_if_non_finite(state: TrainState, manager: ocp.CheckpointManager, workdir: Path) -> None:
+    bad = int(jax.device_get(state.bad_step))
+    if bad >= 0:
+        manager.wait_until_finished()
+        raise NonFiniteError(
+            f"non-finite loss or gradient at step {bad}; stopped without saving it. The last good "
+            f"checkpoint is step {manager.latest_step()} in {workdir}"
+        )
+
+
+def _log_prediction(writer, predict, variables, sample, step: int) -> None:
+    pred = np.asarray(predict(variables, jnp.asarray(sample["left"][None], jnp.float32),
+                              jnp.asarray(sample["right"][None], jnp.float32))[0])
+    scale = max(float(np.max(sample["disp"])), 1e-6)
+    writer.add_image("validation/disparity", np.clip(pred / scale, 0, 1), step, dataformats="HW")
+    writer.add_image("validation/ground_truth", np.clip(sample["disp"] / scale, 0, 1), step, dataformats="HW")

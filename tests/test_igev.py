@@ -1,0 +1,222 @@
+"""Selective-IGEV: parity with the official code, parameter count, converter, scan, layers."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import traverse_util
+
+from selective_jax import parity
+from selective_jax.config import ConfigError, SelectiveIGEVConfig
+from selective_jax.conv_blocks import BatchNorm3d, ConvTranspose
+from selective_jax.convert import CheckpointError, convert_state_dict, load_backbone, to_flax_layout
+from selective_jax.igev import SelectiveIGEV
+from selective_jax.mobilenet import FEATURE_GROUPS
+from selective_jax.models import SELECTIVE_IGEV
+
+FIXTURE = Path(__file__).parent / "fixtures" / "selective_igev.json"
+INPUTS = ("image1", "image2", "disp_gt", "valid_gt")
+
+
+@pytest.fixture(scope="module")
+def igev_fixture():
+    return parity.Fixture.load(FIXTURE)
+
+
+@pytest.fixture(scope="module")
+def parity_rows(igev_fixture):
+    return parity.run_parity(igev_fixture)
+
+
+@pytest.fixture(scope="module")
+def official_state(igev_fixture):
+    return parity.fixture_state_dict(igev_fixture.manifest, igev_fixture.meta["seed"])
+
+
+@pytest.fixture(scope="module")
+def converted(official_state):
+    return convert_state_dict(official_state, SELECTIVE_IGEV, SelectiveIGEVConfig())
+
+
+def test_every_parity_row_passes(parity_rows):
+    failed = [row for row in parity_rows if not row.passed]
+    assert not failed, parity.format_table(parity_rows)
+
+
+def test_parity_covers_every_array_of_the_fixture(parity_rows, igev_fixture):
+    compared = {row.name for row in parity_rows}
+    assert set(igev_fixture.arrays) - set(INPUTS) == compared
+
+
+def test_fixture_arch_is_the_default_config(igev_fixture):
+    assert SelectiveIGEVConfig.from_official_args(igev_fixture.meta["arch"]) == SelectiveIGEVConfig()
+
+
+def test_trainable_parameter_count(igev_fixture):
+    """13,140,932 as the paper and the official count: the Flax model holds all of them
+    but the 16 of a BatchNorm3d that the official hourglass builds and never applies."""
+    shapes = SELECTIVE_IGEV.variable_shapes(SelectiveIGEVConfig())
+    count = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(shapes["params"]))
+    unused = SELECTIVE_IGEV.unused_prefixes(SelectiveIGEVConfig())
+    never_applied = sum(
+        int(np.prod(shape))
+        for key, shape, _, alias in igev_fixture.manifest
+        if key.startswith(unused) and key.endswith(("weight", "bias")) and alias is None
+    )
+    assert never_applied == 16
+    assert count + never_applied == igev_fixture.meta["n_params"] == 13_140_932
+
+
+def test_config_round_trips_through_json_and_validates():
+    config = SelectiveIGEVConfig(hidden_dims=[96, 96, 96], max_disp=768, n_gru_layers=2)
+    assert config.hidden_dims == (96, 96, 96)
+    assert SelectiveIGEVConfig(**json.loads(json.dumps(dataclasses.asdict(config)))) == config
+    for bad, message in (
+        ({"hidden_dims": (128, 64, 128)}, "three equal"),
+        ({"max_disp": 200}, "multiple of 32"),
+        ({"n_downsample": 3}, "n_downsample must be 2"),
+        ({"large_kernel_size": 4}, "odd"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            SelectiveIGEVConfig(**bad)
+
+
+def test_converter_names_missing_unexpected_and_misshaped_keys(official_state):
+    state = dict(official_state)
+    del state["cost_agg.agg_0.1.conv.weight"]
+    state["cost_agg.agg_9.0.conv.weight"] = np.zeros((8, 8, 1, 1, 1), np.float32)
+    state["spx_gru.0.weight"] = np.zeros((64, 9, 3, 3), np.float32)
+    with pytest.raises(CheckpointError) as error:
+        convert_state_dict(state, SELECTIVE_IGEV, SelectiveIGEVConfig())
+    message = str(error.value)
+    assert "1 missing: params/cost_agg/agg_0_1/conv/kernel" in message
+    assert "1 unexpected: cost_agg.agg_9.0.conv.weight" in message
+    assert "1 mis-shaped: spx_gru.0.weight (64, 9, 3, 3) (expected (64, 9, 4, 4))" in message
+
+
+def test_converter_flips_transposed_kernels(official_state, converted):
+    torch_kernel = official_state["cost_agg.conv3_up.conv.weight"]  # (in, out, 4, 4, 4)
+    flax_kernel = converted["params"]["cost_agg"]["conv3_up"]["conv"]["kernel"]
+    np.testing.assert_array_equal(flax_kernel[3, 2, 0], torch_kernel[:, :, 0, 1, 3])
+
+
+def _timm_state_dict(official_state):
+    """An ImageNet-style mobilenetv2_100 state dict (timm's names) holding the fixture's
+    backbone tensors, plus the parts of timm's model that the official code drops."""
+    timm = {}
+    for key, value in official_state.items():
+        if not key.startswith("feature.") or key.startswith(("feature.deconv", "feature.conv4")):
+            continue
+        key = key[len("feature."):]
+        if key.startswith("block"):
+            group, position, index, rest = key[len("block"):].split(".", 3)
+            stage = FEATURE_GROUPS[int(group)][int(position)]
+            key = f"blocks.{stage}.{index}.{rest}"
+        timm[key] = value
+    timm["blocks.6.0.conv_pw.weight"] = np.ones((960, 160, 1, 1), np.float32)
+    timm["conv_head.weight"] = np.ones((1280, 320, 1, 1), np.float32)
+    for leaf in ("weight", "bias", "running_mean", "running_var"):
+        timm[f"bn2.{leaf}"] = np.ones((1280,), np.float32)
+    timm["classifier.weight"] = np.ones((1000, 1280), np.float32)
+    timm["classifier.bias"] = np.ones((1000,), np.float32)
+    return timm
+
+
+def test_imagenet_backbone_loads_into_the_feature_network_alone(official_state, converted):
+    timm = _timm_state_dict(official_state)
+    assert "blocks.4.2.conv_pwl.weight" in timm  # the official block3.1.2
+    zeros = jax.tree_util.tree_map(
+        lambda leaf: np.zeros(leaf.shape, np.float32), SELECTIVE_IGEV.variable_shapes(SelectiveIGEVConfig())
+    )
+    loaded = traverse_util.flatten_dict(load_backbone(zeros, timm))
+    reference = traverse_util.flatten_dict(converted)
+    backbone = [path for path in loaded if path[1] == "feature" and not path[2].startswith(("deconv", "conv4"))]
+    # stem, one depthwise-separable and 15 inverted-residual blocks: 48 convs, 48 batch norms
+    assert len(backbone) == 48 + 48 * 4
+    for path in backbone:
+        np.testing.assert_array_equal(loaded[path], reference[path], err_msg="/".join(path))
+    untouched = [path for path in loaded if path not in backbone]
+    assert untouched and all(not np.any(loaded[path]) for path in untouched)
+
+
+def test_imagenet_backbone_refuses_a_wrong_state_dict(official_state):
+    timm = _timm_state_dict(official_state)
+    del timm["blocks.3.2.bn2.running_var"]
+    timm["blocks.2.0.conv_dw.weight"] = np.zeros((144, 1, 5, 5), np.float32)
+    timm["stem.weight"] = np.zeros((1,), np.float32)
+    variables = SELECTIVE_IGEV.variable_shapes(SelectiveIGEVConfig())
+    with pytest.raises(CheckpointError) as error:
+        load_backbone(variables, timm)
+    message = str(error.value)
+    assert "1 missing: batch_stats/feature/block3_0_2/bn2/var" in message
+    assert "1 unexpected: stem.weight" in message
+    assert "1 mis-shaped: blocks.2.0.conv_dw.weight (144, 1, 5, 5) (expected (144, 1, 3, 3))" in message
+
+
+def _lowered_size(iters: int) -> int:
+    config = SelectiveIGEVConfig()
+    model = SelectiveIGEV(config)
+    image = jnp.zeros((1, 32, 32, 3))
+    variables = SELECTIVE_IGEV.variable_shapes(config)
+
+    def forward(variables, image1, image2):
+        return model.apply(variables, image1, image2, iters=iters)["disp_preds"]
+
+    return len(jax.jit(forward).lower(variables, image, image).as_text())
+
+
+def test_iterations_are_a_scan():
+    assert _lowered_size(32) < 1.02 * _lowered_size(4)
+
+
+def test_image_size_must_be_a_multiple_of_32():
+    model = SelectiveIGEV(SelectiveIGEVConfig())
+    image = jnp.zeros((1, 48, 64, 3))
+    with pytest.raises(ValueError, match="not divisible by 32"):
+        jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), image, image, iters=1))
+
+
+def test_transposed_conv_matches_pytorch_semantics():
+    """Against a direct scatter-add of ConvTranspose3d(kernel 4, stride 2, padding 1)
+    with a PyTorch-layout (in, out, k, k, k) weight, loaded through the converter."""
+    rng = np.random.default_rng(0)
+    weight = rng.standard_normal((5, 3, 4, 4, 4))
+    x = rng.standard_normal((1, 5, 3, 2, 4))  # (N, C_in, D, H, W)
+    out = np.zeros((1, 3, 2 * 3 + 2, 2 * 2 + 2, 2 * 4 + 2))
+    for d, h, w in np.ndindex(3, 2, 4):
+        out[:, :, 2 * d : 2 * d + 4, 2 * h : 2 * h + 4, 2 * w : 2 * w + 4] += np.einsum(
+            "ni,iodhw->nodhw", x[:, :, d, h, w], weight
+        )
+    expected = out[:, :, 1:-1, 1:-1, 1:-1]  # padding 1 crops one voxel per side
+    layer = ConvTranspose(3, 4, 2, 1, use_bias=False, ndim=3)
+    kernel = to_flax_layout(weight.astype(np.float32), transposed_conv=True)
+    y = layer.apply({"params": {"kernel": kernel}}, jnp.asarray(np.moveaxis(x, 1, -1), jnp.float32))
+    np.testing.assert_allclose(np.moveaxis(np.asarray(y), -1, 1), expected, atol=1e-5)
+
+
+def test_batch_norm_3d_trains_like_pytorch():
+    """Batch statistics (biased variance) normalise; the running averages move by
+    momentum 0.1 towards the batch mean and the unbiased variance."""
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((2, 3, 4, 5, 6)) * 3 + 1
+    layer = BatchNorm3d()
+    variables = {
+        "params": {"scale": np.full(6, 2.0, np.float32), "bias": np.full(6, 0.5, np.float32)},
+        "batch_stats": {"mean": np.zeros(6, np.float32), "var": np.ones(6, np.float32)},
+    }
+    y, state = layer.apply(variables, jnp.asarray(x, jnp.float32), train=True, mutable=["batch_stats"])
+    axes = (0, 1, 2, 3)
+    mean, var = x.mean(axes), x.var(axes)
+    np.testing.assert_allclose(np.asarray(y), (x - mean) / np.sqrt(var + 1e-5) * 2 + 0.5, atol=1e-4)
+    np.testing.assert_allclose(state["batch_stats"]["mean"], 0.1 * mean, rtol=1e-5)
+    n = x.size // 6
+    np.testing.assert_allclose(state["batch_stats"]["var"], 0.9 + 0.1 * var * n / (n - 1), rtol=1e-5)
+    eval_y = layer.apply(variables, jnp.asarray(x, jnp.float32))
+    np.testing.assert_allclose(np.asarray(eval_y), x / np.sqrt(1 + 1e-5) * 2 + 0.5, rtol=1e-5)

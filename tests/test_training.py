@@ -1,0 +1,214 @@
+"""Training: the official schedule and loss, data parallelism, exact resumption."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import smoke
+from selective_jax import parity, training
+from selective_jax.config import SelectiveRAFTConfig
+from selective_jax.convert import convert_state_dict
+from selective_jax.models import SELECTIVE_RAFT
+
+ROOT = Path(__file__).parents[1]
+FIXTURE = ROOT / "tests" / "fixtures" / "selective_raft.json"
+
+
+@pytest.mark.parametrize(
+    "step, expected",
+    [
+        (0, 8.000000e-06),
+        (1, 8.096000e-06),
+        (1000, 1.040000e-04),
+        (1999, 1.999040e-04),
+        (2000, 2.000000e-04),
+        (2001, 1.999990e-04),
+        (100000, 1.010600e-04),
+        (199999, 1.017592e-07),
+        (200099, 8.000000e-10),
+    ],
+)
+def test_onecycle_schedule_matches_pytorch(step, expected):
+    schedule = training.onecycle_schedule(2e-4, 200_000 + 100)
+    assert float(schedule(step)) == pytest.approx(expected, rel=2e-5)
+
+
+def test_train_step_loss_and_gradient_norm_equal_the_official_step():
+    fixture = parity.Fixture.load(FIXTURE)
+    # Unrolled: the same function, and much faster on CPU (see SelectiveRAFTConfig).
+    config = SelectiveRAFTConfig.from_official_args(fixture.meta["arch"], unroll_iterations=True)
+    variables = convert_state_dict(
+        parity.fixture_state_dict(fixture.manifest, fixture.meta["seed"]), SELECTIVE_RAFT, config
+    )
+    schedule = training.onecycle_schedule(2e-4, 1000)
+    trainer = training.Trainer(SELECTIVE_RAFT, config, fixture.meta["train_iters"], schedule)
+    state = trainer.replicate(
+        training.create_train_state(trainer.model, variables, training.make_optimizer(schedule))
+    )
+    arrays = fixture.arrays
+    batch = {
+        "left": arrays["image1"][None].astype(np.float32),
+        "right": arrays["image2"][None].astype(np.float32),
+        "disp": arrays["disp_gt"][None],
+        "valid": arrays["valid_gt"][None],
+    }
+    new_state, metrics = trainer.step(state, trainer.global_batch(batch))
+    assert float(metrics["loss"]) == pytest.approx(float(arrays["train_loss"]), rel=1e-4)
+    assert float(metrics["grad_norm"]) == pytest.approx(float(arrays["train_grad_norm"]), rel=1e-3)
+    assert int(new_state.step) == 1 and int(new_state.bad_step) == -1
+    # Clipped to norm 1 then AdamW: the first step moves each parameter by about lr.
+    moved = jnp.abs(
+        new_state.params["sam"]["samconv"]["kernel"] - variables["params"]["sam"]["samconv"]["kernel"]
+    )
+    assert 0.5 * float(schedule(0)) < float(jnp.max(moved)) < 1.5 * float(schedule(0))
+
+
+def _tiny_trainer(train_iters: int = 2):
+    config = SelectiveRAFTConfig(
+        hidden_dim=32, n_gru_layers=2, corr_levels=2, corr_radius=2,
+        encoder_dims=(32, 48, 64), feature_dim=64, unroll_iterations=True,
+    )
+    schedule = training.onecycle_schedule(1e-3, 200)
+    trainer = training.Trainer(SELECTIVE_RAFT, config, train_iters, schedule)
+    model = trainer.model
+    image = jnp.zeros((1, 32, 64, 3))
+    variables = jax.jit(lambda: model.init(jax.random.PRNGKey(0), image, image, iters=1))()
+    state = trainer.replicate(
+        training.create_train_state(model, variables, training.make_optimizer(schedule))
+    )
+    return trainer, state
+
+
+def _synthetic_batch(seed: int, batch_size: int = 2):
+    rng = np.random.default_rng(seed)
+    left = rng.uniform(0, 255, (batch_size, 32, 64, 3)).astype(np.float32)
+    return {
+        "left": left,
+        "right": np.roll(left, -2, axis=2),
+        "disp": np.full((batch_size, 32, 64), 2.0, np.float32),
+        "valid": np.ones((batch_size, 32, 64), np.float32),
+    }
+
+
+def test_non_finite_step_freezes_the_state_and_names_the_step(tmp_path):
+    trainer, state = _tiny_trainer()
+    state, _ = trainer.step(state, trainer.global_batch(_synthetic_batch(0)))
+    good = jax.device_get(state.params)
+    bad = _synthetic_batch(1)
+    bad["left"][0, 3, 3, 0] = np.nan
+    state, metrics = trainer.step(state, trainer.global_batch(bad))
+    assert not np.isfinite(float(metrics["loss"]))
+    state, _ = trainer.step(state, trainer.global_batch(_synthetic_batch(2)))
+    assert int(state.bad_step) == 1
+    np.testing.assert_array_equal(jax.device_get(state.params)["fnet"]["conv1"]["kernel"], good["fnet"]["conv1"]["kernel"])
+
+    class Manager:
+        def wait_until_finished(self):
+            pass
+
+        def latest_step(self):
+            return 1
+
+    with pytest.raises(training.NonFiniteError, match="at step 1; .*checkpoint is step 1"):
+        training._stop_if_non_finite(state, Manager(), tmp_path)
+
+
+def _run(script: str, env_extra: dict | None = None, cache_dir: Path | None = None) -> str:
+    """Run ``script`` in a fresh Python process; ``cache_dir`` shares compiled programs
+    between such processes (JAX's persistent compilation cache) to save compile time."""
+    env = dict(os.environ, **(env_extra or {}))
+    if cache_dir is not None:
+        env.update(
+            JAX_COMPILATION_CACHE_DIR=str(cache_dir),
+            JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+            JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+        )
+    result = subprocess.run(
+        [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
+    )
+    assert result.returncode == 0, result.stderr[-4000:]
+    return result.stdout
+
+
+def test_one_step_on_two_devices_equals_one_device():
+    script = """
+import json, jax, numpy as np
+from jax.sharding import Mesh
+from tests.test_training import _tiny_trainer, _synthetic_batch
+from selective_jax import training
+assert jax.device_count() == 2, jax.devices()
+out = {}
+for n in (1, 2):
+    trainer, state = _tiny_trainer()
+    trainer = training.Trainer(trainer.spec, trainer.model_config, trainer.train_iters, trainer.schedule,
+                               mesh=Mesh(np.asarray(jax.devices()[:n]), ("data",)))
+    state = trainer.replicate(state)
+    batch = trainer.global_batch(_synthetic_batch(3, batch_size=4))
+    assert len(batch["left"].sharding.device_set) == n
+    state, metrics = trainer.step(state, batch)
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)]
+    out[n] = (float(metrics["loss"]), leaves)
+loss_gap = abs(out[1][0] - out[2][0])
+param_gap = max(float(np.max(np.abs(a - b))) for a, b in zip(out[1][1], out[2][1]))
+print(json.dumps({"loss_gap": loss_gap, "param_gap": param_gap, "loss": out[1][0]}))
+"""
+    stdout = _run(script, {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    gaps = json.loads(stdout.strip().splitlines()[-1])
+    assert gaps["loss"] > 0
+    assert gaps["loss_gap"] <= 1e-5
+    assert gaps["param_gap"] <= 1e-5
+
+
+def _resume_config(workdir: Path) -> str:
+    return f"""
+from configs import smoke
+from selective_jax import training
+config = smoke.get_config()
+config.num_steps = 6
+config.checkpoint_every = 2
+config.log_every = 2
+config.train_iters = 2
+config.valid_iters = 1
+config.data.num_pairs = 40
+config.data.crop_size = (32, 64)
+config.validation.num_pairs = 1
+config.validation.height = 32
+config.validation.width = 64
+config.arch.corr_radius = 2
+"""
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path):
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    base = _resume_config(tmp_path)
+    dump = """
+import jax, numpy as np, orbax.checkpoint as ocp
+state = training.restore_variables(WORKDIR, training.initial_variables(
+    training.get_model_spec(config.model), training.model_config_from(training.get_model_spec(config.model), config), config))
+np.savez(WORKDIR / "params.npz", *[np.asarray(x) for x in jax.tree_util.tree_leaves(state["params"])])
+"""
+    cache = tmp_path / "compilation_cache"
+    _run(base + f"from pathlib import Path\nWORKDIR = Path({str(straight)!r})\n"
+         "training.train_and_evaluate(config, WORKDIR)\n" + dump, cache_dir=cache)
+    # First process: stops after 3 steps (as if killed right after its checkpoint).
+    _run(base + f"from pathlib import Path\nWORKDIR = Path({str(resumed)!r})\n"
+         "training.train_and_evaluate(config, WORKDIR, until_step=3)\n", cache_dir=cache)
+    assert sorted(p.name for p in (resumed / "checkpoints").iterdir() if p.name.isdigit()) == ["2", "3"]
+    # A fresh process on the same workdir resumes at step 3 and finishes.
+    _run(base + f"from pathlib import Path\nWORKDIR = Path({str(resumed)!r})\n"
+         "training.train_and_evaluate(config, WORKDIR)\n" + dump, cache_dir=cache)
+    with np.load(straight / "params.npz") as a, np.load(resumed / "params.npz") as b:
+        assert a.files == b.files
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key])
+    summary = json.loads((resumed / "summary.json").read_text())
+    assert summary["steps"] == 6
