@@ -3,9 +3,9 @@
     python train.py                      # same as --config configs/smoke.py
 
 Nothing to download. It prints the held-out end-point error before and after
-training; training should at least halve it (measured: 300 steps took 6.57 px to
-1.04 px on a 2-core CPU shared with other jobs, in about 9 minutes; 200 steps take
-about two thirds of that).
+training; training should at least halve it (measured on a 2-core CPU shared with other
+jobs: 300 steps took it from 6.57 px to 1.04 px in about 9 minutes; these 150 steps
+take about half that).
 """
 
 from configs import common
@@ -15,7 +15,7 @@ def get_config(model: str = "selective_raft"):
     config = common.recipe(
         model,
         source="synthetic",
-        num_steps=200,
+        num_steps=150,
         crop_size=(64, 96),
         arch={
             "hidden_dim": 32,
@@ -41,6 +41,6 @@ def get_config(model: str = "selective_raft"):
     config.validation.height = 64
     config.validation.width = 96
     config.log_every = 25
-    config.checkpoint_every = 100
+    config.checkpoint_every = 50
     config.eval_every = 0
     return config

@@ -117,6 +117,49 @@ def conv_transpose(
     return ConvTranspose(features, kernel_size, stride, padding, use_bias, ndim, dtype, name=name)
 
 
+def _channel_mean(x: jax.Array) -> jax.Array:
+    """Mean over every axis but the last (channels), summed in stages: each innermost
+    row first, then the row sums. In float32, one long sequential sum over a whole
+    cost volume (~10^5 terms per channel) loses digits that the batch-norm gradient,
+    a difference of such means, cannot spare; PyTorch sums in a cascade too."""
+    total = x
+    for axis in reversed(range(x.ndim - 1)):
+        total = jnp.sum(total, axis=axis)
+    return total / (x.size // x.shape[-1])
+
+
+@jax.custom_vjp
+def batch_norm_with_batch_stats(x: jax.Array, scale: jax.Array, bias: jax.Array):
+    """Training-mode batch norm over every axis but the last: (y, mean, biased var).
+
+    The gradient is PyTorch's closed form, ``scale * invstd * (g - mean(g) - xhat *
+    mean(g * xhat))``; mean and var are returned for the running averages only and
+    are not differentiated (their cotangents are ignored).
+    """
+    return _batch_norm_forward(x, scale, bias)[0]
+
+
+def _batch_norm_forward(x, scale, bias):
+    mean = _channel_mean(x)
+    var = _channel_mean(jnp.square(x - mean))
+    inv_std = jax.lax.rsqrt(var + NORM_EPS)
+    x_hat = (x - mean) * inv_std
+    return (x_hat * scale + bias, mean, var), (x_hat, inv_std, scale)
+
+
+def _batch_norm_backward(residuals, cotangents):
+    x_hat, inv_std, scale = residuals
+    g = cotangents[0]
+    grad_bias = _channel_mean(g)
+    grad_scale = _channel_mean(g * x_hat)
+    grad_x = scale * inv_std * (g - grad_bias - x_hat * grad_scale)
+    count = x_hat.size // x_hat.shape[-1]
+    return grad_x, grad_scale * count, grad_bias * count
+
+
+batch_norm_with_batch_stats.defvjp(_batch_norm_forward, _batch_norm_backward)
+
+
 class BatchNorm3d(nn.Module):
     """``nn.BatchNorm3d`` (eps 1e-5, momentum 0.1).
 
@@ -137,19 +180,17 @@ class BatchNorm3d(nn.Module):
         running_mean = self.variable("batch_stats", "mean", jnp.zeros, (channels,), jnp.float32)
         running_var = self.variable("batch_stats", "var", jnp.ones, (channels,), jnp.float32)
         real = jnp.promote_types(x.dtype, jnp.float32)
-        x32 = x.astype(real)
-        if train:
-            axes = tuple(range(x.ndim - 1))
-            mean = jnp.mean(x32, axis=axes)
-            var = jnp.mean(jnp.square(x32 - mean), axis=axes)
-            if not self.is_initializing():
-                count = x.size // channels
-                unbiased = var * (count / max(count - 1, 1))
-                running_mean.value = (1 - BN_MOMENTUM) * running_mean.value + BN_MOMENTUM * jax.lax.stop_gradient(mean)
-                running_var.value = (1 - BN_MOMENTUM) * running_var.value + BN_MOMENTUM * jax.lax.stop_gradient(unbiased)
-        else:
+        scale, bias = scale.astype(real), bias.astype(real)
+        if not train:
             mean, var = running_mean.value.astype(real), running_var.value.astype(real)
-        y = (x32 - mean) * jax.lax.rsqrt(var + NORM_EPS) * scale.astype(real) + bias.astype(real)
+            y = (x.astype(real) - mean) * jax.lax.rsqrt(var + NORM_EPS) * scale + bias
+            return y.astype(self.dtype)
+        y, mean, var = batch_norm_with_batch_stats(x.astype(real), scale, bias)
+        if not self.is_initializing():
+            count = x.size // channels
+            unbiased = jax.lax.stop_gradient(var) * (count / max(count - 1, 1))
+            running_mean.value = (1 - BN_MOMENTUM) * running_mean.value + BN_MOMENTUM * jax.lax.stop_gradient(mean)
+            running_var.value = (1 - BN_MOMENTUM) * running_var.value + BN_MOMENTUM * unbiased
         return y.astype(self.dtype)
 
 

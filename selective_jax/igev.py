@@ -181,8 +181,9 @@ class SelectiveIGEV(nn.Module):
     ``test_mode=True`` only the last prediction, (B, H, W), upsampled once.
 
     ``disp_init`` (B, H/4, W/4), positive, starts the iterations from a given
-    disparity instead of the initial disparity of the geometry encoding volume (the
-    official ``flow_init`` argument is accepted and ignored). ``train=True`` is the
+    disparity instead of the initial disparity of the geometry encoding volume, which
+    ``init_disp`` still returns (the official forward takes a ``flow_init`` that it
+    never uses). ``train=True`` is the
     official training mode after ``freeze_bn()``: the 3D batch norms use batch
     statistics and update their running averages, so apply it with
     ``mutable=['batch_stats']``; 2D batch norms are always frozen.

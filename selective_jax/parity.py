@@ -162,14 +162,22 @@ def _igev_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarr
 
 
 def _igev_train_loss(model, params, others, batch, iters):
-    # Training mode updates the 3D batch norms' running averages; the loss ignores them.
-    # Differentiated, so a nested jit: compiled with the default options.
-    apply = jax.jit(functools.partial(model.apply, iters=iters, train=True, mutable=["batch_stats"]))
-    out, _ = apply({"params": params, **others}, batch["image1"], batch["image2"])
-    return sequence_loss(
-        out["disp_preds"], batch["disp"], batch["valid"], init_disp=out["init_disp"],
-        max_disp=model.config.max_disp,
-    )[0]
+    def loss(params, others, batch):
+        # Training mode updates the 3D batch norms' running averages; the loss ignores them.
+        out, _ = model.apply(
+            {"params": params, **others}, batch["image1"], batch["image2"], iters=iters,
+            train=True, mutable=["batch_stats"],
+        )
+        return sequence_loss(
+            out["disp_preds"], batch["disp"], batch["valid"], init_disp=out["init_disp"],
+            max_disp=model.config.max_disp,
+        )[0]
+
+    # Forward and loss as one compiled program, as in a training step. (With the loss
+    # dispatched op by op, the gradient of the feature network's 1/32 transposed conv
+    # came out ten times farther from the official float32 one than the official
+    # float64 one is, on a fixture with n_gru_layers=2, corr_levels=3, corr_radius=3.)
+    return jax.jit(lambda params: loss(params, others, batch))(params)
 
 
 ADAPTERS: dict[str, ParityAdapter] = {

@@ -360,6 +360,8 @@ def train_and_evaluate(config, workdir: str | Path, until_step: int | None = Non
         )
         state = restored["state"]
     is_main = jax.process_index() == 0
+    if is_main:
+        (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
     writer = SummaryWriter(str(workdir / "tensorboard")) if is_main else None
     predict = make_predictor(trainer.model, config.valid_iters)
     samples = validation_samples(config)

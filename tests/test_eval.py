@@ -485,22 +485,18 @@ def test_bad_input_is_one_error_line_with_status_2(zero_checkpoint, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--dataset", "sintel"], "error: argument --dataset: invalid choice: 'sintel'"),
-    (["--model", "selective_igev"], "error: "),
-    (["--regions", "edges", "--dataset", "eth3d"], "error: --regions edges is the paper's split of Scene Flow"),
-    (["--iters", "0"], "error: --iters must be positive counts"),
+    (["--dataset", "sintel"], "argument --dataset: invalid choice: 'sintel'"),
+    (["--model", "selective_igev"], "holds a selective_raft checkpoint, not selective_igev"),
+    (["--regions", "edges", "--dataset", "eth3d"], "--regions edges is the paper's split of Scene Flow"),
+    (["--iters", "0"], "--iters must be positive counts"),
 ])
 def test_bad_arguments(zero_checkpoint, tmp_path, capsys, args, message):
     sceneflow_tree(tmp_path / "sf", [np.ones((H, W), np.float32)])
-    base = {"--checkpoint": str(zero_checkpoint), "--dataset": "sceneflow", "--root": str(tmp_path / "sf")}
-    for flag, value in zip(args[::2], args[1::2]):
-        base[flag] = value
-    argv = [item for pair in base.items() for item in pair]
-    assert evaluation.main(argv) == 2
+    flags = {"--checkpoint": str(zero_checkpoint), "--dataset": "sceneflow", "--root": str(tmp_path / "sf")}
+    flags.update(zip(args[::2], args[1::2]))
+    assert evaluation.main([item for flag in flags.items() for item in flag]) == 2
     err = capsys.readouterr().err
-    assert err.startswith(message) and err.count("\n") == 1
-    if args[:2] == ["--model", "selective_igev"]:
-        assert "holds a selective_raft checkpoint, not selective_igev" in err
+    assert err.startswith("error: ") and message in err and err.count("\n") == 1
 
 
 def test_workdir_needs_its_config_and_a_checkpoint(zero_checkpoint, tmp_path, capsys):

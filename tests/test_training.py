@@ -212,3 +212,11 @@ np.savez(WORKDIR / "params.npz", *[np.asarray(x) for x in jax.tree_util.tree_lea
             np.testing.assert_array_equal(a[key], b[key])
     summary = json.loads((resumed / "summary.json").read_text())
     assert summary["steps"] == 6
+
+
+def test_smoke_config_halves_the_validation_error(tmp_path):
+    """The embedded default (``python train.py``) learns: held-out EPE at least halves."""
+    summary = training.train_and_evaluate(smoke.get_config(), tmp_path / "smoke")
+    assert summary["steps"] == smoke.get_config().num_steps
+    assert summary["epe_after"] <= 0.5 * summary["epe_before"], summary
+    assert json.loads((tmp_path / "smoke" / "config.json").read_text())["model"] == "selective_raft"

@@ -1,0 +1,77 @@
+"""Training-step speed and peak host memory, per model, with and without remat.
+
+    python benchmarks/train_speed.py --size 320 736 --batch 2 --iters 22 --steps 2
+
+Each configuration runs in its own process so that its peak resident memory (the
+figure printed, from getrusage) is its own. Speed is reported as steps per second
+after compilation and as a ratio against the first configuration of the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+CHILD = r"""
+import json, resource, sys, time
+import jax, jax.numpy as jnp, numpy as np
+from selective_jax import training
+from selective_jax.models import get_model_spec
+model, remat, unroll, h, w, batch, iters, steps = sys.argv[1:9]
+spec = get_model_spec(model)
+config = spec.config_cls(remat=remat == "1", unroll_iterations=unroll == "1")
+schedule = training.onecycle_schedule(2e-4, 1000)
+trainer = training.Trainer(spec, config, int(iters), schedule)
+size = spec.size_multiple(config) * 2
+image = jnp.zeros((1, size, size, 3))
+variables = jax.jit(lambda: trainer.model.init(jax.random.PRNGKey(0), image, image, iters=1, test_mode=True))()
+state = trainer.replicate(training.create_train_state(trainer.model, variables, training.make_optimizer(schedule)))
+rng = np.random.default_rng(0)
+left = rng.uniform(0, 255, (int(batch), int(h), int(w), 3)).astype(np.float32)
+batch_arrays = {"left": left, "right": np.roll(left, -8, axis=2),
+                "disp": np.full(left.shape[:3], 8.0, np.float32), "valid": np.ones(left.shape[:3], np.float32)}
+start = time.perf_counter()
+state, metrics = trainer.step(state, trainer.global_batch(batch_arrays))
+jax.block_until_ready(metrics)
+compile_s = time.perf_counter() - start
+start = time.perf_counter()
+for _ in range(int(steps)):
+    state, metrics = trainer.step(state, trainer.global_batch(batch_arrays))
+jax.block_until_ready(metrics)
+step_s = (time.perf_counter() - start) / int(steps)
+peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+print(json.dumps({"compile_and_first_step_s": compile_s, "step_s": step_s, "peak_rss_gib": peak_gib,
+                  "device": str(jax.devices()[0].platform)}))
+"""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--models", nargs="+", default=["selective_raft", "selective_igev"])
+    parser.add_argument("--size", nargs=2, type=int, default=[320, 736])
+    parser.add_argument("--batch", type=int, default=2)
+    parser.add_argument("--iters", type=int, default=22)
+    parser.add_argument("--steps", type=int, default=2)
+    parser.add_argument("--unroll", action="store_true", help="unroll the iterations (faster on CPU)")
+    args = parser.parse_args()
+    baseline = None
+    print(f"{'model':<16} {'remat':<6} {'s/step':>9} {'steps/s':>9} {'ratio':>7} {'compile+1 s':>12} {'peak RSS GiB':>13}")
+    for model in args.models:
+        for remat in (False, True):
+            command = [sys.executable, "-c", CHILD, model, str(int(remat)), str(int(args.unroll)),
+                       *map(str, args.size), str(args.batch), str(args.iters), str(args.steps)]
+            result = subprocess.run(command, capture_output=True, text=True)
+            if result.returncode:
+                print(f"{model:<16} {str(remat):<6} failed: {result.stderr.strip().splitlines()[-1]}")
+                continue
+            figures = json.loads(result.stdout.strip().splitlines()[-1])
+            rate = 1.0 / figures["step_s"]
+            baseline = baseline or rate
+            print(f"{model:<16} {str(remat):<6} {figures['step_s']:9.2f} {rate:9.4f} {rate / baseline:7.2f} "
+                  f"{figures['compile_and_first_step_s']:12.1f} {figures['peak_rss_gib']:13.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
