@@ -21,7 +21,10 @@ from selective_jax import training
 from selective_jax.models import get_model_spec
 model, remat, unroll, h, w, batch, iters, steps = sys.argv[1:9]
 spec = get_model_spec(model)
-config = spec.config_cls(remat=remat == "1", unroll_iterations=unroll == "1")
+options = {"remat": remat == "1"}
+if "unroll_iterations" in spec.config_cls.__dataclass_fields__:
+    options["unroll_iterations"] = unroll == "1"
+config = spec.config_cls(**options)
 schedule = training.onecycle_schedule(2e-4, 1000)
 trainer = training.Trainer(spec, config, int(iters), schedule)
 size = spec.size_multiple(config) * 2
@@ -54,7 +57,9 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--iters", type=int, default=22)
     parser.add_argument("--steps", type=int, default=2)
-    parser.add_argument("--unroll", action="store_true", help="unroll the iterations (faster on CPU)")
+    parser.add_argument(
+        "--unroll", action="store_true", help="unroll the iterations where the model can (faster on CPU)"
+    )
     args = parser.parse_args()
     baseline = None
     print(f"{'model':<16} {'remat':<6} {'s/step':>9} {'steps/s':>9} {'ratio':>7} {'compile+1 s':>12} {'peak RSS GiB':>13}")

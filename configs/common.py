@@ -72,6 +72,8 @@ def recipe(
     config.valid_iters = 32
     config.max_disp = 192.0  # pixels with |gt| >= max_disp are not supervised
     config.init_from = init_from  # converted checkpoint, official .pth or a workdir
+    # Selective-IGEV from scratch: an ImageNet mobilenetv2_100 state dict (.pth, timm names).
+    config.init_backbone = ""
 
     config.data = ml_collections.ConfigDict()
     config.data.source = source  # a mixture recipe of selective_jax.data.mixtures, or "synthetic"

@@ -173,10 +173,12 @@ def _igev_train_loss(model, params, others, batch, iters):
             max_disp=model.config.max_disp,
         )[0]
 
-    # Forward and loss as one compiled program, as in a training step. (With the loss
-    # dispatched op by op, the gradient of the feature network's 1/32 transposed conv
-    # came out ten times farther from the official float32 one than the official
-    # float64 one is, on a fixture with n_gru_layers=2, corr_levels=3, corr_radius=3.)
+    # Forward and loss compiled as one program, the batch and the running statistics
+    # as constants. The float32 gradient of the feature network's 1/32 transposed conv
+    # is fragile on XLA:CPU: on a fixture with n_gru_layers=2, corr_levels=3 and
+    # corr_radius=3 it lands 1.1x the official code's own float32-float64 distance
+    # this way, 11x with the loss dispatched op by op or the batch passed as jit
+    # arguments (the float64 port matches the official float64 gradient either way).
     return jax.jit(lambda params: loss(params, others, batch))(params)
 
 

@@ -27,7 +27,7 @@ from flax.training import train_state
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tensorboardX import SummaryWriter
 
-from selective_jax.convert import load_checkpoint
+from selective_jax.convert import load_backbone, load_checkpoint, load_torch_state_dict
 from selective_jax.data.mixtures import build_mixture
 from selective_jax.data.pipeline import make_train_iterator
 from selective_jax.data.readers import build_dataset
@@ -256,12 +256,17 @@ def model_config_from(spec: ModelSpec, config) -> Any:
 
 def initial_variables(spec: ModelSpec, model_config, config) -> dict:
     """Fresh parameters (seeded), or ``config.init_from``: a converted checkpoint, an
-    official ``.pth`` or another run's workdir (its newest checkpoint)."""
+    official ``.pth`` or another run's workdir (its newest checkpoint).
+    ``config.init_backbone`` (an ImageNet ``mobilenetv2_100`` state dict, timm's names)
+    initialises Selective-IGEV's backbone."""
     model = spec.build(model_config)
     multiple = spec.size_multiple(model_config)
     image = jnp.zeros((1, 2 * multiple, 2 * multiple, 3), jnp.float32)
     init = jax.jit(lambda rng: model.init(rng, image, image, iters=1, test_mode=True))
     variables = init(jax.random.PRNGKey(config.seed))
+    if config.get("init_backbone"):
+        # The official IGEV training starts its MobileNetV2 from ImageNet weights.
+        variables = load_backbone(variables, load_torch_state_dict(config.init_backbone))
     if not config.init_from:
         return variables
     source = Path(config.init_from)

@@ -220,3 +220,30 @@ def test_smoke_config_halves_the_validation_error(tmp_path):
     assert summary["steps"] == smoke.get_config().num_steps
     assert summary["epe_after"] <= 0.5 * summary["epe_before"], summary
     assert json.loads((tmp_path / "smoke" / "config.json").read_text())["model"] == "selective_raft"
+
+
+@pytest.mark.parametrize(
+    "name, steps, crop_raft, crop_igev",
+    [
+        ("sceneflow", 200_000, (320, 720), (320, 736)),
+        ("kitti", 50_000, (320, 720), (320, 736)),
+        ("eth3d_stage1", 300_000, (384, 512), (384, 512)),
+        ("eth3d_stage2", 90_000, (320, 720), (320, 736)),
+        ("middlebury_stage1", 200_000, (384, 512), (384, 512)),
+        ("middlebury_stage2", 100_000, (384, 768), (384, 768)),
+    ],
+)
+def test_paper_recipes_build_for_both_models(name, steps, crop_raft, crop_igev):
+    import importlib
+
+    from selective_jax.models import get_model_spec
+
+    module = importlib.import_module(f"configs.{name}")
+    assert "python train.py --config configs/" in module.__doc__
+    for model, crop in (("selective_raft", crop_raft), ("selective_igev", crop_igev)):
+        config = module.get_config(model)
+        assert (config.num_steps, tuple(config.data.crop_size), config.batch_size) == (steps, crop, 8)
+        assert (config.lr, config.weight_decay, config.train_iters) == (2e-4, 1e-5, 22)
+        model_config = training.model_config_from(get_model_spec(model), config)
+        if model == "selective_igev":
+            assert model_config.max_disp == (768 if name == "middlebury_stage2" else 192)
