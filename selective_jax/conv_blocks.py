@@ -119,9 +119,8 @@ def conv_transpose(
 
 def _channel_mean(x: jax.Array) -> jax.Array:
     """Mean over every axis but the last (channels), summed in stages: each innermost
-    row first, then the row sums. In float32, one long sequential sum over a whole
-    cost volume (~10^5 terms per channel) loses digits that the batch-norm gradient,
-    a difference of such means, cannot spare; PyTorch sums in a cascade too."""
+    row first, then the row sums, rather than one sequential float32 sum of a whole
+    cost volume (~10^4-10^5 terms per channel). PyTorch's CPU sums cascade too."""
     total = x
     for axis in reversed(range(x.ndim - 1)):
         total = jnp.sum(total, axis=axis)
