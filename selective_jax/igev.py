@@ -41,7 +41,7 @@ from selective_jax.encoders import ContextEncoder
 from selective_jax.geometry import CombinedGeometryVolume, combined_geometry_volume, lookup_geometry
 from selective_jax.layers import Dtype, conv, instance_norm
 from selective_jax.mobilenet import FeatureNetwork
-from selective_jax.raft import check_stereo_pair
+from selective_jax.raft import prepare_stereo_pair
 from selective_jax.update import DispHead, MotionEncoder, SelectiveConvGRU, pool2x, resize_like
 from selective_jax.upsample import neighbourhood_3x3
 
@@ -203,14 +203,11 @@ class SelectiveIGEV(nn.Module):
     ) -> jax.Array | dict[str, jax.Array]:
         cfg = self.config
         dtype = compute_dtype(cfg.dtype)
-        check_stereo_pair(image1, image2, size_multiple(cfg))
-        if iters < 1:
-            raise ValueError(f"iters must be at least 1, got {iters}")
+        image1, image2 = prepare_stereo_pair(image1, image2, size_multiple(cfg), iters, dtype)
         batch = image1.shape[0]
         # Volumes, disparities and upsampling weights run in at least float32.
         real = jnp.promote_types(dtype, jnp.float32)
-        images = jnp.concatenate([image1, image2], axis=0).astype(real)
-        images = (2 * (images / 255.0) - 1.0).astype(dtype)
+        images = jnp.concatenate([image1, image2], axis=0)
 
         # Every 2D norm is per sample (instance norm, frozen batch norm), so both
         # views go through the feature network and the stems as one batch.

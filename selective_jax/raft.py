@@ -50,6 +50,18 @@ def check_stereo_pair(image1: jax.Array, image2: jax.Array, multiple: int) -> No
         )
 
 
+def prepare_stereo_pair(
+    image1: jax.Array, image2: jax.Array, multiple: int, iters: int, dtype
+) -> tuple[jax.Array, jax.Array]:
+    """Check a pair at the model boundary and scale it from [0, 255] to [-1, 1]
+    (the official ``2 * (image / 255) - 1``), computed in at least float32."""
+    check_stereo_pair(image1, image2, multiple)
+    if iters < 1:
+        raise ValueError(f"iters must be at least 1, got {iters}")
+    real = jnp.promote_types(dtype, jnp.float32)
+    return tuple((2 * (image.astype(real) / 255.0) - 1.0).astype(dtype) for image in (image1, image2))
+
+
 class RefinementStep(nn.Module):
     """One iteration: look up the pyramid at the current match, update, upsample.
 
@@ -114,14 +126,10 @@ class SelectiveRAFT(nn.Module):
     ) -> jax.Array | dict[str, jax.Array]:
         cfg = self.config
         dtype = compute_dtype(cfg.dtype)
-        check_stereo_pair(image1, image2, size_multiple(cfg))
-        if iters < 1:
-            raise ValueError(f"iters must be at least 1, got {iters}")
+        image1, image2 = prepare_stereo_pair(image1, image2, size_multiple(cfg), iters, dtype)
         batch = image1.shape[0]
         # Coordinates, correlation and upsampling run in at least float32.
         real = jnp.promote_types(dtype, jnp.float32)
-        image1 = (2 * (image1.astype(real) / 255.0) - 1.0).astype(dtype)
-        image2 = (2 * (image2.astype(real) / 255.0) - 1.0).astype(dtype)
 
         # Instance norm is per sample, so both views go through the encoder as one batch.
         fmaps = FeatureEncoder(
