@@ -133,6 +133,8 @@ class SelectiveIGEVConfig:
       dtype: compute dtype ("float32" or "bfloat16"; "float64" for exactness checks);
         parameters, the volumes and the disparity stay in at least float32.
       remat: rematerialise each refinement iteration in the backward pass.
+      unroll_iterations: compile the refinement scan fully unrolled (the CPU
+        workaround described in SelectiveRAFTConfig).
     """
 
     hidden_dims: tuple[int, ...] = (128, 128, 128)
@@ -145,6 +147,7 @@ class SelectiveIGEVConfig:
     large_kernel_size: int = 3
     dtype: str = "float32"
     remat: bool = False
+    unroll_iterations: bool = False
 
     def __post_init__(self):
         # JSON and argparse give lists; the frozen config keeps a hashable tuple.

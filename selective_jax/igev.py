@@ -268,7 +268,9 @@ class SelectiveIGEV(nn.Module):
 
         step = RefinementStep
         if cfg.remat:
-            step = nn.remat(step, prevent_cse=False)
+            # Inside a rolled scan XLA cannot merge the recomputation with the forward
+            # pass; unrolled it can, which would silently undo the remat.
+            step = nn.remat(step, prevent_cse=cfg.unroll_iterations)
         scan = nn.scan(
             step,
             variable_broadcast="params",
@@ -276,6 +278,7 @@ class SelectiveIGEV(nn.Module):
             split_rngs={"params": False},
             in_axes=(nn.broadcast, nn.broadcast, nn.broadcast),
             length=iters,
+            unroll=iters if cfg.unroll_iterations else 1,
         )
         height, width = init_disp.shape[1:]
         mask0 = jnp.zeros((batch, height, width, MASK_FEATURES), dtype)

@@ -174,7 +174,9 @@ class SelectiveRAFT(nn.Module):
 
         step = RefinementStep
         if cfg.remat:
-            step = nn.remat(step, prevent_cse=False)
+            # Inside a rolled scan XLA cannot merge the recomputation with the forward
+            # pass; unrolled it can, which would silently undo the remat.
+            step = nn.remat(step, prevent_cse=cfg.unroll_iterations)
         scan = nn.scan(
             step,
             variable_broadcast="params",

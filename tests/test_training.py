@@ -17,6 +17,7 @@ from configs import smoke
 from selective_jax import parity, training
 from selective_jax.config import SelectiveRAFTConfig
 from selective_jax.convert import convert_state_dict
+from selective_jax.loss import sequence_loss
 from selective_jax.models import SELECTIVE_RAFT
 
 ROOT = Path(__file__).parents[1]
@@ -72,11 +73,11 @@ def test_train_step_loss_and_gradient_norm_equal_the_official_step():
     assert 0.5 * float(schedule(0)) < float(jnp.max(moved)) < 1.5 * float(schedule(0))
 
 
-def _tiny_trainer(train_iters: int = 2):
-    config = SelectiveRAFTConfig(
-        hidden_dim=32, n_gru_layers=2, corr_levels=2, corr_radius=2,
-        encoder_dims=(32, 48, 64), feature_dim=64, unroll_iterations=True,
-    )
+def _tiny_trainer(train_iters: int = 2, **options):
+    config = SelectiveRAFTConfig(**{
+        "hidden_dim": 32, "n_gru_layers": 2, "corr_levels": 2, "corr_radius": 2,
+        "encoder_dims": (32, 48, 64), "feature_dim": 64, "unroll_iterations": True, **options,
+    })
     schedule = training.onecycle_schedule(1e-3, 200)
     trainer = training.Trainer(SELECTIVE_RAFT, config, train_iters, schedule)
     model = trainer.model
@@ -97,6 +98,32 @@ def _synthetic_batch(seed: int, batch_size: int = 2):
         "disp": np.full((batch_size, 32, 64), 2.0, np.float32),
         "valid": np.ones((batch_size, 32, 64), np.float32),
     }
+
+
+def test_remat_and_unrolling_change_memory_not_the_gradient():
+    batch = _synthetic_batch(4)
+    results = {}
+    for name, options in {
+        "unrolled": {},
+        "unrolled + remat": {"remat": True},
+        "scanned + remat": {"remat": True, "unroll_iterations": False},
+    }.items():
+        trainer, state = _tiny_trainer(**options)
+
+        def loss_fn(params, model=trainer.model, batch_stats=state.batch_stats):
+            out = model.apply({"params": params, "batch_stats": batch_stats}, batch["left"],
+                              batch["right"], iters=3, train=True)
+            return sequence_loss(out["disp_preds"], batch["disp"], batch["valid"])[0]
+
+        loss, grads = jax.jit(jax.value_and_grad(loss_fn))(state.params)
+        results[name] = (float(loss), jax.tree_util.tree_leaves(jax.device_get(grads)))
+    loss, grads = results.pop("unrolled")
+    scale = max(float(np.max(np.abs(g))) for g in grads)
+    assert loss > 0 and scale > 0
+    for name, (other_loss, other_grads) in results.items():
+        assert other_loss == pytest.approx(loss, rel=1e-6), name
+        for a, b in zip(grads, other_grads):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * scale, err_msg=name)
 
 
 def test_non_finite_step_freezes_the_state_and_names_the_step(tmp_path):
