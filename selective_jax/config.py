@@ -38,7 +38,10 @@ class SelectiveRAFTConfig:
       small_kernel_size, large_kernel_size: the SRU's two ConvGRU kernels (Sec. 3.4).
       dtype: compute dtype ("float32" or "bfloat16"); parameters and the
         correlation volume stay float32.
-      remat: rematerialise each refinement iteration in the backward pass.
+      remat: rematerialise each refinement iteration in the backward pass. Measured
+        on XLA:CPU at 320x736, batch 2, 22 iterations: the step's memory plan drops
+        from 25.8 to 9.3 GiB with a rolled scan; unrolled, XLA's scheduler keeps the
+        recomputed activations alive and the plan stays at ~23 GiB.
       unroll_iterations: compile the refinement scan fully unrolled. XLA:CPU runs
         convolutions inside loop bodies, and their gradients, many times slower
         than outside (jax-ml/jax#12868); unrolling restores CPU speed at the cost of
@@ -132,7 +135,9 @@ class SelectiveIGEVConfig:
       small_kernel_size, large_kernel_size: the SRU's two ConvGRU kernels (Sec. 3.4).
       dtype: compute dtype ("float32" or "bfloat16"; "float64" for exactness checks);
         parameters, the volumes and the disparity stay in at least float32.
-      remat: rematerialise each refinement iteration in the backward pass.
+      remat: rematerialise each refinement iteration in the backward pass (at
+        320x736, batch 2, 22 iterations on XLA:CPU: 29.0 -> 13.6 GiB with a rolled
+        scan, no saving unrolled; see SelectiveRAFTConfig).
       unroll_iterations: compile the refinement scan fully unrolled (the CPU
         workaround described in SelectiveRAFTConfig).
     """

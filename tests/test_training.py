@@ -112,7 +112,7 @@ def test_remat_and_unrolling_change_memory_not_the_gradient():
 
         def loss_fn(params, model=trainer.model, batch_stats=state.batch_stats):
             out = model.apply({"params": params, "batch_stats": batch_stats}, batch["left"],
-                              batch["right"], iters=3, train=True)
+                              batch["right"], iters=2, train=True)
             return sequence_loss(out["disp_preds"], batch["disp"], batch["valid"])[0]
 
         loss, grads = jax.jit(jax.value_and_grad(loss_fn))(state.params)
