@@ -1,6 +1,10 @@
 """Training-step speed and peak host memory, per model, with and without remat.
 
     python benchmarks/train_speed.py --size 320 736 --batch 2 --iters 22 --steps 2
+    python benchmarks/train_speed.py --batch 1 --unroll --remat off --warmup 0 --steps 1  # CPU
+
+On XLA:CPU the rolled scan's step takes about an hour at full size (convolution
+gradients inside loops, jax-ml/jax#12868); --unroll avoids that but needs more memory.
 
 Each configuration runs in its own process so that its peak resident memory (from
 getrusage) is its own. Beside it, "XLA plan" is the compiled step's own figure
