@@ -41,7 +41,7 @@ from selective_jax.encoders import ContextEncoder
 from selective_jax.geometry import CombinedGeometryVolume, combined_geometry_volume, lookup_geometry
 from selective_jax.layers import Dtype, conv, instance_norm
 from selective_jax.mobilenet import FeatureNetwork
-from selective_jax.raft import prepare_stereo_pair
+from selective_jax.raft import prepare_stereo_pair, refinement_scan
 from selective_jax.update import DispHead, MotionEncoder, SelectiveConvGRU, pool2x, resize_like
 from selective_jax.upsample import neighbourhood_3x3
 
@@ -266,20 +266,7 @@ class SelectiveIGEV(nn.Module):
                 raise ValueError(f"disp_init must have shape {init_disp.shape}, got {disp_init.shape}")
             disp = disp_init.astype(real)
 
-        step = RefinementStep
-        if cfg.remat:
-            # Inside a rolled scan XLA cannot merge the recomputation with the forward
-            # pass; unrolled it can, which would silently undo the remat.
-            step = nn.remat(step, prevent_cse=cfg.unroll_iterations)
-        scan = nn.scan(
-            step,
-            variable_broadcast="params",
-            variable_axes={"intermediates": 0},
-            split_rngs={"params": False},
-            in_axes=(nn.broadcast, nn.broadcast, nn.broadcast),
-            length=iters,
-            unroll=iters if cfg.unroll_iterations else 1,
-        )
+        scan = refinement_scan(RefinementStep, cfg, iters, n_broadcast=3)
         height, width = init_disp.shape[1:]
         mask0 = jnp.zeros((batch, height, width, MASK_FEATURES), dtype)
         (_, disp, mask_feat), per_iteration = scan(cfg, test_mode, name="refinement")(

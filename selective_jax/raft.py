@@ -100,6 +100,25 @@ class RefinementStep(nn.Module):
         return (net, coords1, mask), disp_up
 
 
+def refinement_scan(step: type[nn.Module], cfg, iters: int, n_broadcast: int) -> type[nn.Module]:
+    """``step`` iterated ``iters`` times with nn.scan: shared parameters, per-iteration
+    intermediates, ``n_broadcast`` loop-invariant inputs after the carry; ``cfg.remat``
+    and ``cfg.unroll_iterations`` choose rematerialisation and unrolling."""
+    if cfg.remat:
+        # Inside a rolled scan XLA cannot merge the recomputation with the forward
+        # pass; unrolled it can, which would silently undo the remat.
+        step = nn.remat(step, prevent_cse=cfg.unroll_iterations)
+    return nn.scan(
+        step,
+        variable_broadcast="params",
+        variable_axes={"intermediates": 0},
+        split_rngs={"params": False},
+        in_axes=(nn.broadcast,) * n_broadcast,
+        length=iters,
+        unroll=iters if cfg.unroll_iterations else 1,
+    )
+
+
 class SelectiveRAFT(nn.Module):
     """Selective-RAFT.
 
@@ -172,20 +191,7 @@ class SelectiveRAFT(nn.Module):
                 )
             coords1 = coords0 - disp_init.astype(real)
 
-        step = RefinementStep
-        if cfg.remat:
-            # Inside a rolled scan XLA cannot merge the recomputation with the forward
-            # pass; unrolled it can, which would silently undo the remat.
-            step = nn.remat(step, prevent_cse=cfg.unroll_iterations)
-        scan = nn.scan(
-            step,
-            variable_broadcast="params",
-            variable_axes={"intermediates": 0},
-            split_rngs={"params": False},
-            in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast),
-            length=iters,
-            unroll=iters if cfg.unroll_iterations else 1,
-        )
+        scan = refinement_scan(RefinementStep, cfg, iters, n_broadcast=4)
         mask0 = jnp.zeros(
             (batch, height, width, 9 * cfg.downsample_factor**2), dtype
         )
