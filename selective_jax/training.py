@@ -134,7 +134,7 @@ def train_step(
         return loss, (metrics, updates.get("batch_stats", state.batch_stats))
 
     (loss, (metrics, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    grad_norm = optax.global_norm(grads)
+    grad_norm = optax.tree.norm(grads)
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & (state.bad_step < 0)
     updated = state.apply_gradients(grads=grads, batch_stats=batch_stats)
     # A non-finite step freezes the state (and remembers where) instead of writing NaNs.

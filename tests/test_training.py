@@ -18,7 +18,7 @@ from selective_jax import parity, training
 from selective_jax.config import SelectiveRAFTConfig
 from selective_jax.convert import convert_state_dict
 from selective_jax.loss import sequence_loss
-from selective_jax.models import SELECTIVE_RAFT
+from selective_jax.models import SELECTIVE_RAFT, get_model_spec
 
 ROOT = Path(__file__).parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "selective_raft.json"
@@ -73,18 +73,22 @@ def test_train_step_loss_and_gradient_norm_equal_the_official_step():
     assert 0.5 * float(schedule(0)) < float(jnp.max(moved)) < 1.5 * float(schedule(0))
 
 
-def _tiny_trainer(train_iters: int = 2, **options):
-    config = SelectiveRAFTConfig(**{
-        "hidden_dim": 32, "n_gru_layers": 2, "corr_levels": 2, "corr_radius": 2,
-        "encoder_dims": (32, 48, 64), "feature_dim": 64, "unroll_iterations": True, **options,
-    })
+TINY_ARCH = {
+    "selective_raft": {"hidden_dim": 32, "n_gru_layers": 2, "corr_levels": 2, "corr_radius": 2,
+                       "encoder_dims": (32, 48, 64), "feature_dim": 64},
+    "selective_igev": {"hidden_dims": (16, 16, 16), "n_gru_layers": 1, "corr_radius": 2, "max_disp": 32},
+}
+
+
+def _tiny_trainer(train_iters: int = 2, model: str = "selective_raft", optimizer=None, **options):
+    spec = get_model_spec(model)
+    config = spec.config_cls(**{**TINY_ARCH[model], "unroll_iterations": True, **options})
     schedule = training.onecycle_schedule(1e-3, 200)
-    trainer = training.Trainer(SELECTIVE_RAFT, config, train_iters, schedule)
-    model = trainer.model
+    trainer = training.Trainer(spec, config, train_iters, schedule)
     image = jnp.zeros((1, 32, 64, 3))
-    variables = jax.jit(lambda: model.init(jax.random.PRNGKey(0), image, image, iters=1))()
+    variables = jax.jit(lambda: trainer.model.init(jax.random.PRNGKey(0), image, image, iters=1))()
     state = trainer.replicate(
-        training.create_train_state(model, variables, training.make_optimizer(schedule))
+        training.create_train_state(trainer.model, variables, optimizer or training.make_optimizer(schedule))
     )
     return trainer, state
 
@@ -166,33 +170,61 @@ def _run(script: str, env_extra: dict | None = None, cache_dir: Path | None = No
     return result.stdout
 
 
-def test_one_step_on_two_devices_equals_one_device():
-    script = """
+def _one_step_on_one_and_two_devices(model: str, dtype: str = "float32") -> dict:
+    """Gaps between one training step (the real optimizer) on a 1-device and a 2-device
+    mesh, measured in a fresh process with 2 fake CPU devices."""
+    script = f"""
 import json, jax, numpy as np
+jax.config.update("jax_enable_x64", {dtype == "float64"})
 from jax.sharding import Mesh
 from tests.test_training import _tiny_trainer, _synthetic_batch
 from selective_jax import training
 assert jax.device_count() == 2, jax.devices()
-out = {}
+leaves = lambda tree: [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(tree)]
+cast = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x, {dtype!r}), tree)
+gap = lambda a, b: max([float(np.max(np.abs(x - y))) for x, y in zip(a, b)] or [0.0])
+out = {{}}
 for n in (1, 2):
-    trainer, state = _tiny_trainer()
+    trainer, state = _tiny_trainer(model={model!r}, dtype={dtype!r})
+    state = state.replace(params=cast(state.params), batch_stats=cast(state.batch_stats),
+                          opt_state=state.tx.init(cast(state.params)))
+    initial_stats = leaves(state.batch_stats)  # copied now: the step donates the state
     trainer = training.Trainer(trainer.spec, trainer.model_config, trainer.train_iters, trainer.schedule,
                                mesh=Mesh(np.asarray(jax.devices()[:n]), ("data",)))
     state = trainer.replicate(state)
     batch = trainer.global_batch(_synthetic_batch(3, batch_size=4))
     assert len(batch["left"].sharding.device_set) == n
     state, metrics = trainer.step(state, batch)
-    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)]
-    out[n] = (float(metrics["loss"]), leaves)
-loss_gap = abs(out[1][0] - out[2][0])
-param_gap = max(float(np.max(np.abs(a - b))) for a, b in zip(out[1][1], out[2][1]))
-print(json.dumps({"loss_gap": loss_gap, "param_gap": param_gap, "loss": out[1][0]}))
+    assert jax.tree_util.tree_leaves(state.params)[0].dtype == {dtype!r}
+    out[n] = (float(metrics["loss"]), leaves(state.params), leaves(state.batch_stats))
+print(json.dumps({{"loss": out[1][0], "loss_gap": abs(out[1][0] - out[2][0]),
+                  "param_gap": gap(out[1][1], out[2][1]), "stats_gap": gap(out[1][2], out[2][2]),
+                  "stats_moved": gap(initial_stats, out[1][2])}}))
 """
     stdout = _run(script, {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
-    gaps = json.loads(stdout.strip().splitlines()[-1])
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+def test_one_step_on_two_devices_equals_one_device():
+    gaps = _one_step_on_one_and_two_devices("selective_raft")
     assert gaps["loss"] > 0
     assert gaps["loss_gap"] <= 1e-5
     assert gaps["param_gap"] <= 1e-5
+    assert gaps["stats_moved"] == 0.0  # RAFT's 2D BatchNorm is frozen
+
+
+def test_igev_step_on_two_devices_equals_one_device_in_float64():
+    """IGEV's BatchNorm3d trains on batch statistics, which must come from the whole
+    global batch, not from each device's half: the running averages and the step must
+    not depend on the mesh. In float64: at this tiny size IGEV's float32 gradient carries
+    ~2.5% rounding error (float64 sharded vs unsharded: 1.8e-14), which AdamW's first step,
+    about lr * sign(gradient), turns into 2 * lr parameter differences."""
+    gaps = _one_step_on_one_and_two_devices("selective_igev", "float64")
+    assert gaps["loss"] > 0
+    assert gaps["loss_gap"] <= 1e-10 * gaps["loss"]
+    assert gaps["param_gap"] <= 1e-8
+    assert gaps["stats_gap"] <= 1e-10
+    assert gaps["stats_moved"] > 1e-4
 
 
 def _resume_config(workdir: Path) -> str:
