@@ -80,7 +80,7 @@ TINY_ARCH = {
 }
 
 
-def _tiny_trainer(train_iters: int = 2, model: str = "selective_raft", optimizer=None, **options):
+def _tiny_trainer(train_iters: int = 2, model: str = "selective_raft", **options):
     spec = get_model_spec(model)
     config = spec.config_cls(**{**TINY_ARCH[model], "unroll_iterations": True, **options})
     schedule = training.onecycle_schedule(1e-3, 200)
@@ -88,7 +88,7 @@ def _tiny_trainer(train_iters: int = 2, model: str = "selective_raft", optimizer
     image = jnp.zeros((1, 32, 64, 3))
     variables = jax.jit(lambda: trainer.model.init(jax.random.PRNGKey(0), image, image, iters=1))()
     state = trainer.replicate(
-        training.create_train_state(trainer.model, variables, optimizer or training.make_optimizer(schedule))
+        training.create_train_state(trainer.model, variables, training.make_optimizer(schedule))
     )
     return trainer, state
 
