@@ -57,11 +57,13 @@ def sequence_loss(
             f"{valid.shape} must have the same (batch, height, width)"
         )
     mask = valid_mask(disp_gt, valid, max_disp)
-    disp_preds = disp_preds.astype(jnp.float32)
+    # At least float32 (bfloat16 predictions are upcast); float64 stays float64.
+    loss_dtype = jnp.promote_types(disp_preds.dtype, jnp.float32)
+    disp_preds = disp_preds.astype(loss_dtype)
     per_iteration = jax.vmap(lambda pred: _masked_mean(jnp.abs(pred - disp_gt), mask))(disp_preds)
     loss = jnp.sum(iteration_weights(disp_preds.shape[0], gamma) * per_iteration)
     if init_disp is not None:
-        loss = loss + _masked_mean(smooth_l1(init_disp.astype(jnp.float32) - disp_gt), mask)
+        loss = loss + _masked_mean(smooth_l1(init_disp.astype(loss_dtype) - disp_gt), mask)
     epe = jnp.abs(disp_preds[-1] - disp_gt)
     metrics = {
         "epe": _masked_mean(epe, mask),
