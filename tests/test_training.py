@@ -80,11 +80,11 @@ TINY_ARCH = {
 }
 
 
-def _tiny_trainer(train_iters: int = 2, model: str = "selective_raft", **options):
+def _tiny_trainer(train_iters: int = 2, model: str = "selective_raft", mesh=None, **options):
     spec = get_model_spec(model)
     config = spec.config_cls(**{**TINY_ARCH[model], "unroll_iterations": True, **options})
     schedule = training.onecycle_schedule(1e-3, 200)
-    trainer = training.Trainer(spec, config, train_iters, schedule)
+    trainer = training.Trainer(spec, config, train_iters, schedule, mesh=mesh)
     image = jnp.zeros((1, 32, 64, 3))
     variables = jax.jit(lambda: trainer.model.init(jax.random.PRNGKey(0), image, image, iters=1))()
     state = trainer.replicate(
@@ -178,19 +178,16 @@ import json, jax, numpy as np
 jax.config.update("jax_enable_x64", {dtype == "float64"})
 from jax.sharding import Mesh
 from tests.test_training import _tiny_trainer, _synthetic_batch
-from selective_jax import training
 assert jax.device_count() == 2, jax.devices()
 leaves = lambda tree: [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(tree)]
 cast = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x, {dtype!r}), tree)
 gap = lambda a, b: max([float(np.max(np.abs(x - y))) for x, y in zip(a, b)] or [0.0])
 out = {{}}
 for n in (1, 2):
-    trainer, state = _tiny_trainer(model={model!r}, dtype={dtype!r})
+    trainer, state = _tiny_trainer(model={model!r}, dtype={dtype!r}, mesh=Mesh(np.asarray(jax.devices()[:n]), ("data",)))
     state = state.replace(params=cast(state.params), batch_stats=cast(state.batch_stats),
                           opt_state=state.tx.init(cast(state.params)))
     initial_stats = leaves(state.batch_stats)  # copied now: the step donates the state
-    trainer = training.Trainer(trainer.spec, trainer.model_config, trainer.train_iters, trainer.schedule,
-                               mesh=Mesh(np.asarray(jax.devices()[:n]), ("data",)))
     state = trainer.replicate(state)
     batch = trainer.global_batch(_synthetic_batch(3, batch_size=4))
     assert len(batch["left"].sharding.device_set) == n
