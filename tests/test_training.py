@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import subprocess
@@ -80,13 +81,21 @@ TINY_ARCH = {
 }
 
 
+@functools.lru_cache
+def _tiny_variables(model: str, config) -> dict:
+    """Initial variables as host arrays: compiling IGEV's init takes ~35 s, and a host copy
+    is never deleted by a step that donates the state built from it."""
+    image = jnp.zeros((1, 32, 64, 3))
+    network = get_model_spec(model).build(config)
+    return jax.device_get(jax.jit(lambda: network.init(jax.random.PRNGKey(0), image, image, iters=1))())
+
+
 def _tiny_trainer(train_iters: int = 2, model: str = "selective_raft", mesh=None, **options):
     spec = get_model_spec(model)
     config = spec.config_cls(**{**TINY_ARCH[model], "unroll_iterations": True, **options})
     schedule = training.onecycle_schedule(1e-3, 200)
     trainer = training.Trainer(spec, config, train_iters, schedule, mesh=mesh)
-    image = jnp.zeros((1, 32, 64, 3))
-    variables = jax.jit(lambda: trainer.model.init(jax.random.PRNGKey(0), image, image, iters=1))()
+    variables = _tiny_variables(model, config)
     state = trainer.replicate(
         training.create_train_state(trainer.model, variables, training.make_optimizer(schedule))
     )
