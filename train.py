@@ -13,7 +13,7 @@ import jax
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from selective_jax import training
+from selective_jax.training import trainer as training
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", str(Path(__file__).parent / "configs" / "smoke.py"), "Training config file.", lock_config=True

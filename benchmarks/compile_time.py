@@ -23,7 +23,7 @@ def main() -> None:
     parser.add_argument("--iters", nargs="+", type=int, default=[4, 32])
     args = parser.parse_args()
     spec = get_model_spec(args.model)
-    config = spec.config_cls()
+    config = spec.config()
     model = spec.build(config)
     variables = spec.variable_shapes(config)
     image = jax.ShapeDtypeStruct((1, *args.size, 3), jnp.float32)

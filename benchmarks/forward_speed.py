@@ -25,7 +25,7 @@ MODELS = ("selective_igev", "selective_raft")
 
 def time_forward(name: str, height: int, width: int, iters: int, dtype: str, repeats: int) -> dict:
     spec = get_model_spec(name)
-    config = spec.config_cls(dtype=dtype)
+    config = spec.config(dtype=dtype)
     model = spec.build(config)
     rng = np.random.default_rng(0)
     image1 = jnp.asarray(rng.integers(0, 256, (1, height, width, 3)), jnp.float32)

@@ -22,7 +22,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from selective_jax.predict import example_pairs, load_predictor, make_demo_checkpoint, padding_for
+from selective_jax.inference import padding_for
+from selective_jax.predict import example_pairs, load_predictor, make_demo_checkpoint
 
 
 def time_precision(checkpoint: str, model: str, precision: str, iters: int, repeats: int, batch_size: int,

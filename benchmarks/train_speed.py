@@ -24,20 +24,17 @@ import sys
 CHILD = r"""
 import json, resource, sys, time
 import jax, jax.numpy as jnp, numpy as np
-from selective_jax import training
+from selective_jax.training import trainer as trainer_lib
 from selective_jax.models import get_model_spec
 model, remat, unroll, h, w, batch, iters, warmup, steps = sys.argv[1:10]
 spec = get_model_spec(model)
-options = {"remat": remat == "1"}
-if "unroll_iterations" in spec.config_cls.__dataclass_fields__:
-    options["unroll_iterations"] = unroll == "1"
-config = spec.config_cls(**options)
-schedule = training.onecycle_schedule(2e-4, 1000)
-trainer = training.Trainer(spec, config, int(iters), schedule)
+config = spec.config(remat=remat == "1", unroll_iterations=unroll == "1")
+schedule = trainer_lib.onecycle_schedule(2e-4, 1000)
+trainer = trainer_lib.Trainer(spec, config, int(iters), schedule)
 size = spec.size_multiple(config) * 2
 image = jnp.zeros((1, size, size, 3))
 variables = jax.jit(lambda: trainer.model.init(jax.random.PRNGKey(0), image, image, iters=1, test_mode=True))()
-state = trainer.replicate(training.create_train_state(trainer.model, variables, training.make_optimizer(schedule)))
+state = trainer.replicate(trainer_lib.create_train_state(trainer.model, variables, trainer_lib.make_optimizer(schedule)))
 rng = np.random.default_rng(0)
 left = rng.uniform(0, 255, (int(batch), int(h), int(w), 3)).astype(np.float32)
 batch_arrays = {"left": left, "right": np.roll(left, -8, axis=2),

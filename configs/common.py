@@ -11,10 +11,10 @@ from __future__ import annotations
 import ml_collections
 
 from selective_jax.data.mixtures import get_recipe
+from selective_jax.models.registry import get_model_spec
 
-MODELS = ("selective_raft", "selective_igev")
-# The official crop for Scene Flow pretraining differs by model (train_stereo.py defaults).
-SCENEFLOW_CROP = {"selective_raft": (320, 720), "selective_igev": (320, 736)}
+# The official crop for Scene Flow pretraining differs by family (train_stereo.py defaults).
+SCENEFLOW_CROP = {"raft": (320, 720), "igev": (320, 736)}
 
 
 def paper_recipe(
@@ -29,7 +29,7 @@ def paper_recipe(
     """A training stage of the paper: steps, crop and mixture from the official recipe."""
     stage = get_recipe(mixture)
     arch = dict(arch or {})
-    if stage.max_disp is not None and model == "selective_igev":
+    if stage.max_disp is not None and get_model_spec(model).family.name == "igev":
         arch["max_disp"] = stage.max_disp  # the geometry volume's range (--max_disp)
     config = recipe(
         model,
@@ -56,9 +56,9 @@ def recipe(
     validation_split: str = "",
     arch: dict | None = None,
 ) -> ml_collections.ConfigDict:
-    """The official ``train_stereo.py`` defaults with the given stage."""
-    if model not in MODELS:
-        raise ValueError(f"model must be one of {MODELS}, got {model!r} (use configs/FILE.py:MODEL)")
+    """The official ``train_stereo.py`` defaults with the given stage, for any registered
+    model (``python -m selective_jax.models``)."""
+    family = get_model_spec(model).family.name
     config = ml_collections.ConfigDict()
     config.model = model
     config.arch = ml_collections.ConfigDict(arch or {})
@@ -70,7 +70,9 @@ def recipe(
     config.clip_norm = 1.0
     config.train_iters = 22
     config.valid_iters = 32
-    config.max_disp = 192.0  # pixels with |gt| >= max_disp are not supervised
+    # Pixels with |gt| >= max_disp are not supervised; 0: the official training's bound
+    # (Selective-RAFT 192 px, RAFT-Stereo 700, the IGEV family its arch max_disp).
+    config.max_disp = 0.0
     config.init_from = init_from  # converted checkpoint, official .pth or a workdir
     # Selective-IGEV from scratch: an ImageNet mobilenetv2_100 state dict (.pth, timm names).
     config.init_backbone = ""
@@ -78,7 +80,7 @@ def recipe(
     config.data = ml_collections.ConfigDict()
     config.data.source = source  # a mixture recipe of selective_jax.data.mixtures, or "synthetic"
     config.data.roots = ml_collections.ConfigDict()  # dataset name -> folder
-    config.data.crop_size = crop_size or SCENEFLOW_CROP[model]
+    config.data.crop_size = crop_size or SCENEFLOW_CROP[family]
     config.data.augment = "auto"  # each dataset's own augmentor, as the official mixtures
     config.data.spatial_scale = (-0.2, 0.4)
     config.data.saturation_range = (0.0, 1.4)

@@ -31,15 +31,12 @@ import jax
 import numpy as np
 from flax import serialization, traverse_util
 
-from selective_jax.mobilenet import is_backbone_module, timm_key_to_official
-from selective_jax.models import ModelSpec, get_model_spec
+from selective_jax.errors import CheckpointError, UserError
+from selective_jax.models.registry import MODELS, ModelSpec, get_model_spec
+from selective_jax.parts.mobilenet import is_backbone_module, timm_key_to_official
 
 CHECKPOINT_FORMAT = "selective-jax/1"
 _MAX_LISTED = 12
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that does not fit the model it is loaded into."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +55,7 @@ def strip_data_parallel(state_dict: Mapping[str, Any]) -> dict[str, Any]:
 
 def official_key_to_target(spec: ModelSpec, key: str) -> FlaxTarget | None:
     """The Flax leaf for an official key, or None for keys without one."""
-    for pattern, replacement in spec.key_renames:
+    for pattern, replacement in spec.keys.key_renames:
         key = re.sub(pattern, replacement, key)
     *modules, leaf = key.split(".")
     if leaf == "num_batches_tracked":
@@ -69,9 +66,9 @@ def official_key_to_target(spec: ModelSpec, key: str) -> FlaxTarget | None:
             parts[-1] = f"{parts[-1]}_{part}"
         else:
             parts.append(part)
-    if parts and parts[0] in spec.module_prefixes:
-        parts = [*spec.module_prefixes[parts[0]], *parts[1:]]
-    transposed = spec.is_transposed_conv(".".join(modules))
+    if parts and parts[0] in spec.keys.module_prefixes:
+        parts = [*spec.keys.module_prefixes[parts[0]], *parts[1:]]
+    transposed = spec.keys.is_transposed_conv(".".join(modules))
     if leaf == "running_mean":
         return FlaxTarget("batch_stats", (*parts, "mean"))
     if leaf == "running_var":
@@ -125,28 +122,52 @@ def _listing(names) -> str:
     return shown + (f", ... ({len(names) - _MAX_LISTED} more)" if len(names) > _MAX_LISTED else "")
 
 
-def convert_state_dict(
-    state_dict: Mapping[str, Any], spec: ModelSpec, config: Any
-) -> dict[str, Any]:
-    """Official ``state_dict`` (tensors or numpy arrays) -> ``{'params', 'batch_stats'}``.
+@dataclasses.dataclass(frozen=True)
+class StateDictMatch:
+    """How an official ``state_dict`` fits a model: the converted variables and every key
+    that does not fit (missing, unexpected, mis-shaped, aliases holding different values)."""
 
-    Raises CheckpointError naming every missing, unexpected or mis-shaped key, and
-    keys that alias one tensor in the official model but hold different values.
-    """
+    variables: dict[str, Any]
+    missing: tuple[str, ...] = ()
+    unexpected: tuple[str, ...] = ()
+    misshaped: tuple[str, ...] = ()
+    conflicting: tuple[str, ...] = ()
+
+    @property
+    def mismatches(self) -> int:
+        return len(self.missing) + len(self.unexpected) + len(self.misshaped) + len(self.conflicting)
+
+    def problems(self) -> list[str]:
+        return [
+            f"{len(names)} {what}: {_listing(names)}"
+            for what, names in (
+                ("missing", self.missing), ("unexpected", self.unexpected), ("mis-shaped", self.misshaped),
+                ("aliases with different values", self.conflicting),
+            )
+            if names
+        ]
+
+
+def match_state_dict(state_dict: Mapping[str, Any], spec: ModelSpec, config: Any) -> StateDictMatch:
+    """Map every official key onto the model's variables (see :func:`convert_state_dict`)."""
     state_dict = strip_data_parallel(state_dict)
     expected = {
         (collection, *path): leaf.shape
         for collection, tree in spec.variable_shapes(config).items()
         for path, leaf in traverse_util.flatten_dict(tree).items()
     }
-    unused = spec.unused_prefixes(config)
+    unused = spec.keys.unused_prefixes(config)
     converted: dict[tuple[str, ...], np.ndarray] = {}
     source_key: dict[tuple[str, ...], str] = {}
     unexpected, misshaped, conflicting = [], [], []
     misshaped_targets = set()
     for key, tensor in state_dict.items():
         array = _as_numpy(tensor)
-        target = flax_target_for(spec, key, array.ndim)
+        try:
+            target = flax_target_for(spec, key, array.ndim)
+        except CheckpointError:
+            unexpected.append(key)
+            continue
         if target is None or key.startswith(unused):
             continue
         flat = (target.collection, *target.path)
@@ -167,21 +188,48 @@ def convert_state_dict(
     missing = [
         "/".join(flat) for flat in expected if flat not in converted and flat not in misshaped_targets
     ]
-    problems = []
-    if missing:
-        problems.append(f"{len(missing)} missing: {_listing(missing)}")
-    if unexpected:
-        problems.append(f"{len(unexpected)} unexpected: {_listing(unexpected)}")
-    if misshaped:
-        problems.append(f"{len(misshaped)} mis-shaped: {_listing(misshaped)}")
-    if conflicting:
-        problems.append(f"{len(conflicting)} aliases with different values: {_listing(conflicting)}")
-    if problems:
+    return StateDictMatch(
+        traverse_util.unflatten_dict(converted), tuple(missing), tuple(unexpected), tuple(misshaped), tuple(conflicting)
+    )
+
+
+def convert_state_dict(
+    state_dict: Mapping[str, Any], spec: ModelSpec, config: Any
+) -> dict[str, Any]:
+    """Official ``state_dict`` (tensors or numpy arrays) -> ``{'params', 'batch_stats'}``.
+
+    Raises CheckpointError naming every missing, unexpected or mis-shaped key, and
+    keys that alias one tensor in the official model but hold different values.
+    """
+    match = match_state_dict(state_dict, spec, config)
+    if match.mismatches:
         raise CheckpointError(
-            f"checkpoint does not match {spec.name} with {config}: " + "; ".join(problems)
+            f"checkpoint does not match {spec.name} with {config}: " + "; ".join(match.problems())
             + ". Check --model and the architecture options against the checkpoint."
         )
-    return traverse_util.unflatten_dict(converted)
+    return match.variables
+
+
+def identify_model(state_dict: Mapping[str, Any], source: str) -> ModelSpec:
+    """The released model whose official ``state_dict`` this is, told by its keys and
+    shapes with each model's default options (the key sets of the code bases differ).
+
+    Raises CheckpointError naming the closest candidates when none fits exactly.
+    """
+    fits = []
+    for spec in (s for s in MODELS.values() if s.released):
+        fits.append((match_state_dict(state_dict, spec, spec.config()).mismatches, spec.name))
+    fits.sort()
+    exact = [name for mismatches, name in fits if mismatches == 0]
+    if len(exact) == 1:
+        return get_model_spec(exact[0])
+    if exact:
+        raise CheckpointError(f"{source} fits {', '.join(exact)} alike: say which with --model")
+    closest = ", ".join(f"{name} ({mismatches} keys differ)" for mismatches, name in fits[:2])
+    raise CheckpointError(
+        f"{source} fits no released model with its default options; closest: {closest}. Pass --model "
+        f"and --arch with the options it was trained with (e.g. '{{\"n_gru_layers\": 2}}')"
+    )
 
 
 def _torch_shape(flax_shape, target: FlaxTarget) -> tuple[int, ...]:
@@ -228,24 +276,49 @@ def save_checkpoint(path: str | Path, spec: ModelSpec, config: Any, variables: M
     Path(path).write_bytes(serialization.msgpack_serialize(payload))
 
 
+def load_official(
+    path: str | Path, model: str | None = None, arch: Mapping[str, Any] | None = None, config: Any = None
+) -> tuple[ModelSpec, Any, dict]:
+    """An official ``.pth`` as (spec, config, variables).
+
+    ``model`` None: told from the checkpoint's keys (:func:`identify_model`). The config is
+    ``config``, else the model's with the official arguments ``arch`` (e.g.
+    ``{"n_gru_layers": 2}``). A checkpoint of another released model than ``model`` is
+    named as such.
+    """
+    state = load_torch_state_dict(path)
+    spec = identify_model(state, str(path)) if model is None else get_model_spec(model)
+    config = config if config is not None else spec.config_from_official(arch or {})
+    match = match_state_dict(state, spec, config)
+    if not match.mismatches:
+        return spec, config, match.variables
+    if model is not None:
+        try:
+            other = identify_model(state, str(path))
+        except CheckpointError:
+            other = None
+        if other is not None and other.name != spec.name:
+            raise CheckpointError(f"{path} is a {other.name} checkpoint, not {spec.name}: pass --model {other.name}")
+    raise CheckpointError(
+        f"{path} does not match {spec.name} with {config}: " + "; ".join(match.problems())
+        + ". Check --model and the architecture options (--arch) against the checkpoint."
+    )
+
+
 def load_checkpoint(
-    path: str | Path, model: str | None = None, config: Any = None
+    path: str | Path, model: str | None = None, config: Any = None, arch: Mapping[str, Any] | None = None
 ) -> tuple[ModelSpec, Any, dict]:
     """Load a converted checkpoint (``.msgpack``) or an official ``.pth``.
 
-    ``model`` (a registry name) is required for ``.pth`` files and, when given for a
-    converted file, must match it. ``config`` defaults to the one stored in the file
-    (or the model's default for ``.pth``).
+    ``model`` (a registry name), when given, must match the checkpoint; for a ``.pth``
+    without it the model is told from the keys. ``config`` defaults to the one stored
+    in the file (for ``.pth``: the model's, with the official arguments ``arch``).
     """
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
     if path.suffix in (".pth", ".pt"):
-        if model is None:
-            raise CheckpointError(f"say which model {path} is for (--model)")
-        spec = get_model_spec(model)
-        config = config or spec.config_cls()
-        return spec, config, convert_state_dict(load_torch_state_dict(path), spec, config)
+        return load_official(path, model, arch, config)
     try:
         payload = serialization.msgpack_restore(path.read_bytes())
     except Exception as error:
@@ -255,7 +328,10 @@ def load_checkpoint(
     spec = get_model_spec(payload["model"])
     if model is not None and model != spec.name:
         raise CheckpointError(f"{path} holds a {spec.name} checkpoint, not {model}")
-    stored = spec.config_cls(**json.loads(payload["config"]))
+    try:
+        stored = spec.config_cls(**json.loads(payload["config"]))
+    except (TypeError, json.JSONDecodeError) as error:
+        raise CheckpointError(f"{path}: its stored config does not fit {spec.name} ({error})") from None
     config = config or stored
     variables = payload["variables"]
     _check_tree(path, spec, config, variables)
@@ -289,7 +365,7 @@ def load_backbone(variables: Mapping, state_dict: Mapping[str, Any]) -> dict:
     the official feature network drops, are ignored. Raises CheckpointError naming
     missing, unexpected and mis-shaped keys.
     """
-    spec = get_model_spec("selective_igev")
+    spec = get_model_spec("selective_igev")  # every IGEV-family model names its backbone alike
     flat = traverse_util.flatten_dict(dict(variables))
     backbone = {path for path in flat if path[1:2] == ("feature",) and is_backbone_module(path[2])}
     if not backbone:
@@ -327,23 +403,22 @@ def load_backbone(variables: Mapping, state_dict: Mapping[str, Any]) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m selective_jax.convert",
-        description="Convert an official Selective-Stereo .pth into a selective-jax checkpoint.",
+        description="Convert an official PyTorch checkpoint (.pth) into a selective-jax checkpoint.",
     )
     parser.add_argument("input", help="official checkpoint (.pth)")
     parser.add_argument("output", help="where to write the converted checkpoint (.msgpack)")
-    parser.add_argument("--model", default="selective_raft", help="selective_raft or selective_igev")
+    parser.add_argument("--model", choices=sorted(MODELS),
+                        help="the registered model; default: told from the checkpoint's keys")
     parser.add_argument(
         "--arch", default="{}", help='architecture options as JSON, official names, e.g. \'{"n_gru_layers": 2}\''
     )
     args = parser.parse_args(argv)
     try:
-        spec = get_model_spec(args.model)
-        config = spec.config_cls.from_official_args(json.loads(args.arch))
-        variables = convert_state_dict(load_torch_state_dict(args.input), spec, config)
+        spec, config, variables = load_official(args.input, args.model, json.loads(args.arch))
         save_checkpoint(args.output, spec, config, variables)
-    except (CheckpointError, ValueError) as error:
+    except (UserError, json.JSONDecodeError) as error:
         print(f"error: {error}", file=sys.stderr)
-        return 1
+        return 2
     n = sum(np.size(v) for v in jax.tree_util.tree_leaves(variables.get("params", {})))
     print(f"wrote {args.output}: {spec.name}, {n:,} parameters")
     return 0

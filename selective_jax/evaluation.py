@@ -15,7 +15,7 @@ thresholds and aggregation. Common to all, as in the official code:
 
 * Images are padded by edge replication to multiples of 32, split evenly with the odd
   pixel at the bottom and right (``InputPadder(divis_by=32)``), and the prediction is
-  cropped back (:mod:`selective_jax.predict`).
+  cropped back (:mod:`selective_jax.inference`).
 * The error is ``|pred - gt|`` in pixels. Our models and readers use positive disparity;
   the official Selective-RAFT code compares negative predictions with negated ground
   truth (its dataset stores ``flow = -disp``), which gives the same absolute errors and
@@ -36,10 +36,7 @@ Every prediction is made with batch size 1: in test mode the networks treat each
 independently (frozen batch norm, per-sample instance norm), so the Scene Flow batches of
 8 are an aggregation, not a forward-pass, matter.
 
-The iteration sweep runs the forward pass once with the largest count in training-output
-mode, which upsamples and returns the disparity after every iteration; the disparity
-after iteration k is the one a k-iteration test-mode run returns (the recurrence does not
-depend on the total). A single count uses the test-mode forward, as the official code.
+The iteration sweep is one forward (:class:`selective_jax.inference.Forward`).
 """
 
 from __future__ import annotations
@@ -52,23 +49,20 @@ import json
 import math
 import statistics
 import sys
-import time
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from selective_jax.config import ConfigError
-from selective_jax.convert import CheckpointError, load_checkpoint
-from selective_jax.data.errors import DatasetError
+from selective_jax import metrics
 from selective_jax.data.readers import build_dataset
-from selective_jax.models import MODELS, ModelSpec, get_model_spec
-from selective_jax.predict import PAD_MULTIPLE, pad_to_multiple, unpad
+from selective_jax.errors import UserError
+from selective_jax.inference import Forward, load_model, pad_to_multiple, unpad
+from selective_jax.models.registry import MODELS
 
 DATASETS = ("sceneflow", "kitti2012", "kitti2015", "eth3d", "middlebury")
 MAX_EVAL_DISP = 192.0  # the official Scene Flow and KITTI evaluations drop |gt| >= 192
@@ -83,7 +77,7 @@ PER_IMAGE, PER_BATCH, POOLED = "per_image", "per_batch", "pooled"
 ALL = "all"  # the region of every counted pixel
 
 
-class EvalError(ValueError):
+class EvalError(UserError):
     """Input the evaluation cannot run on; the message is one line saying what to do."""
 
 
@@ -310,10 +304,11 @@ def pair_stats(protocol: Protocol, name: str, pred: np.ndarray, gt: np.ndarray,
                regions: Mapping[str, np.ndarray]) -> PairStats:
     """Sums of one pair: ``pred`` and ``gt`` (H, W) disparities, ``regions`` the
     protocol's masks of this pair (``protocol.regions(sample)``)."""
-    pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
-    if pred.shape != gt.shape:
-        raise EvalError(f"{name}: prediction {pred.shape} and ground truth {gt.shape} differ in shape")
-    error = np.abs(pred - gt)
+    try:
+        error = metrics.absolute_error(pred, gt)
+    except ValueError as problem:
+        raise EvalError(f"{name}: {problem}") from None
+    gt = np.asarray(gt, np.float64)
     pixels = {region: int(mask.sum()) for region, mask in regions.items()}
     error_sums = {region: float(error[mask].sum()) for region, mask in regions.items()}
     outliers = {
@@ -343,63 +338,6 @@ def aggregate(protocol: Protocol, stats: Sequence[PairStats]) -> dict[str, float
                 raise ValueError(f"unknown aggregation {metric.aggregation!r}")
             results[metric.key] = float(value)
     return results
-
-
-# ------------------------------------------------------------------------------ forward
-
-
-class SweepForward:
-    """The model compiled once per padded (1, H, W, 3) shape, returning the disparity after
-    each iteration count of ``iters`` (see the module docstring)."""
-
-    def __init__(self, spec: ModelSpec, config: Any, variables: Any, iters: Sequence[int]):
-        if not iters or min(iters) < 1:
-            raise EvalError(f"--iters must be positive counts, got {list(iters)}")
-        self.iters = tuple(sorted(set(iters)))
-        self.multiple = math.lcm(PAD_MULTIPLE, spec.size_multiple(config))
-        self._model = spec.build(config)
-        self._variables = jax.device_put(variables)
-        self._compiled: dict[tuple[int, ...], Any] = {}
-        self.compile_seconds: dict[str, float] = {}
-
-    @property
-    def mode(self) -> str:
-        if self.iters == (1,):
-            return "test mode, 1 iteration"
-        if len(self.iters) == 1:
-            return f"test mode, {self.iters[0]} iterations"
-        return f"one {max(self.iters)}-iteration forward returning every iteration's disparity"
-
-    def _apply(self, variables, left, right):
-        left, right = left.astype(jnp.float32), right.astype(jnp.float32)
-        if len(self.iters) == 1:
-            disparity = self._model.apply(variables, left, right, iters=self.iters[0], test_mode=True)
-            return disparity[None].astype(jnp.float32)
-        outputs = self._model.apply(variables, left, right, iters=max(self.iters), test_mode=False, train=False)
-        steps = jnp.asarray([k - 1 for k in self.iters])
-        return outputs["disp_preds"][steps].astype(jnp.float32)
-
-    def is_compiled(self, shape: tuple[int, ...]) -> bool:
-        return tuple(shape) in self._compiled
-
-    def compile(self, shape: tuple[int, ...]) -> None:
-        """Compile for uint8 images of ``shape`` (1, H, W, 3), timing it."""
-        image = jax.ShapeDtypeStruct(tuple(shape), np.uint8)
-        start = time.perf_counter()
-        self._compiled[tuple(shape)] = jax.jit(self._apply).lower(self._variables, image, image).compile()
-        self.compile_seconds["x".join(map(str, shape[1:3]))] = time.perf_counter() - start
-
-    def __call__(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, float]:
-        """Padded uint8 (1, H, W, 3) images -> ((len(iters), 1, H, W) disparities, seconds
-        the compiled forward took, inputs already on the device, until its result is ready)."""
-        if not self.is_compiled(left.shape):
-            self.compile(left.shape)
-        left_device, right_device = jax.device_put(left), jax.device_put(right)
-        jax.block_until_ready((left_device, right_device))
-        start = time.perf_counter()
-        disparity = jax.block_until_ready(self._compiled[tuple(left.shape)](self._variables, left_device, right_device))
-        seconds = time.perf_counter() - start
-        return np.asarray(disparity), seconds
 
 
 # ------------------------------------------------------------------------------ running
@@ -466,9 +404,10 @@ def device_description() -> str:
     return f"{device.platform}: {device.device_kind}"
 
 
-def evaluate(protocol: Protocol, source: Sequence[Mapping[str, Any]], forward: SweepForward,
+def evaluate(protocol: Protocol, source: Sequence[Mapping[str, Any]], forward: Forward, variables,
              limit: int | None = None, progress: bool = True) -> Evaluation:
-    """Run ``forward`` on every pair of ``source`` (or the first ``limit``) and score it.
+    """Run ``forward`` with ``variables`` on every pair of ``source`` (or the first
+    ``limit``) and score it.
 
     Each pair is padded, predicted once for all iteration counts and cropped; the time of
     its forward is measured after compilation (compiling a new shape is timed apart)."""
@@ -483,14 +422,14 @@ def evaluate(protocol: Protocol, source: Sequence[Mapping[str, Any]], forward: S
             sample = source[index]
             left, padding = pad_to_multiple(sample["left"][None], forward.multiple)
             right, _ = pad_to_multiple(sample["right"][None], forward.multiple)
-            if not forward.is_compiled(left.shape):
+            if not forward.is_compiled(left.shape, left.dtype):
                 bar.set_postfix_str(f"compiling for {left.shape[1]}x{left.shape[2]}")
-                forward.compile(left.shape)
+                forward.compile(variables, left.shape, left.dtype)
                 bar.set_postfix_str("")
-            disparities, elapsed = forward(left, right)
-            seconds.append(elapsed)
+            result = forward(variables, left, right)
+            seconds.append(result.seconds)
             regions = protocol.regions(sample)
-            for k, disparity in zip(forward.iters, disparities):
+            for k, disparity in zip(forward.iters, result.disparity):
                 stats[k].append(pair_stats(protocol, sample["name"], unpad(disparity, padding)[0], sample["disp"], regions))
     finally:
         bar.close()
@@ -558,49 +497,6 @@ def load_run_config(spec: str):
     return module.get_config(argument) if argument else module.get_config()
 
 
-def load_model(checkpoint: str | Path, model: str | None = None, run_config: str | None = None,
-               precision: str = "float32") -> tuple[ModelSpec, Any, Any]:
-    """(spec, model config, variables) from a converted ``.msgpack``, an official ``.pth``
-    (``model`` needed) or a training workdir (``run_config``: the config it was trained
-    with, ``FILE.py[:MODEL]``; its newest checkpoint is used)."""
-    from selective_jax import training  # orbax and grain: only for workdirs
-
-    path = Path(checkpoint)
-    try:
-        if path.is_dir():
-            if run_config is None:
-                raise EvalError(f"--checkpoint {path} is a training workdir: also give the --config it was trained "
-                                "with, e.g. --config configs/sceneflow.py:selective_igev")
-            if not (path / "checkpoints").is_dir():
-                raise EvalError(f"--checkpoint {path} holds no checkpoints/ folder; give a training workdir, "
-                                "a converted .msgpack or an official .pth")
-            config = load_run_config(run_config)
-            spec = get_model_spec(config.model)
-            if model is not None and model != spec.name:
-                raise EvalError(f"--config {run_config} trains {spec.name}, not --model {model}")
-            model_config = training.model_config_from(spec, config)
-            like = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), spec.variable_shapes(model_config))
-            try:
-                with warnings.catch_warnings():
-                    # Orbax notes that it reads the shardings from the files: right for one process.
-                    warnings.filterwarnings("ignore", message="Sharding info not provided when restoring")
-                    variables = training.restore_variables(path, like)
-            except FileNotFoundError:
-                raise EvalError(f"--checkpoint {path}: its checkpoints/ folder holds no checkpoint") from None
-        else:
-            if run_config is not None:
-                raise EvalError("--config is for a training workdir; a checkpoint file carries its own config")
-            spec, model_config, variables = load_checkpoint(path, model=model)
-        model_config = dataclasses.replace(model_config, dtype=precision)
-    except EvalError:
-        raise
-    except (CheckpointError, ConfigError) as error:
-        raise EvalError(str(error)) from None
-    except ValueError as error:  # an unknown model name from the registry
-        raise EvalError(f"--model: {error}") from None
-    return spec, model_config, variables
-
-
 # ------------------------------------------------------------------------- command line
 
 
@@ -614,11 +510,11 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="python eval.py",
-        description="Evaluate Selective-RAFT or Selective-IGEV with the paper's per-dataset protocols "
+        description="Evaluate any registered model with the paper's per-dataset protocols "
                     "(the official evaluate_stereo.py).",
     )
-    parser.add_argument("--model", choices=sorted(MODELS), help="selective_igev or selective_raft; read from a converted checkpoint, "
-                                        "required for an official .pth")
+    parser.add_argument("--model", choices=sorted(MODELS), help="the registered model; read from a converted checkpoint, "
+                                                             "told from an official .pth's keys")
     parser.add_argument("--checkpoint", required=True, metavar="PATH",
                         help="a converted .msgpack, an official .pth (needs torch) or a training workdir (with --config)")
     parser.add_argument("--config", metavar="FILE.py[:MODEL]",
@@ -660,13 +556,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         protocol = get_protocol(args.dataset, resolution=args.resolution, edge_regions=args.regions == "edges",
                                 canny_thresholds=(low, high))
         source = build_dataset(protocol.reader, args.root, "training" if protocol.reader != "things_test" else "test")
-        spec, config, variables = load_model(args.checkpoint, args.model, args.config, args.precision)
-        forward = SweepForward(spec, config, variables, args.iters)
-        try:
-            evaluation = evaluate(protocol, source, forward, args.limit, progress=not args.no_progress)
-        except jax.errors.JaxRuntimeError as error:
-            first_line = str(error).strip().splitlines()[0]
-            raise EvalError(f"the model failed ({first_line}); try --precision bfloat16 or a smaller --resolution") from None
+        run_config = load_run_config(args.config) if args.config else None
+        loaded = load_model(args.checkpoint, args.model, run_config=run_config, overrides={"dtype": args.precision})
+        spec, config = loaded.spec, loaded.config
+        forward = Forward(spec, config, args.iters)
+        evaluation = evaluate(protocol, source, forward, jax.device_put(loaded.variables), args.limit,
+                              progress=not args.no_progress)
         output = Path(args.output or f"outputs/eval/{spec.name}_{args.dataset}.json")
         payload = {"model": spec.name, "checkpoint": str(args.checkpoint), "config": dataclasses.asdict(config),
                    "root": str(args.root), **evaluation.to_json()}
@@ -675,7 +570,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             output.write_text(json.dumps(payload, indent=2, allow_nan=True))
         except OSError as error:
             raise EvalError(f"--output {output}: {error.strerror or error}") from None
-    except (EvalError, DatasetError) as error:
+    except UserError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(format_table(evaluation, spec.name))

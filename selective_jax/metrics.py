@@ -22,14 +22,20 @@ import numpy as np
 D1_THRESHOLD = 3.0
 
 
+def absolute_error(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """The per-pixel error map ``|pred - gt|`` in float64 (every metric here and every
+    evaluation protocol starts from it)."""
+    pred, gt = np.asarray(pred), np.asarray(gt)
+    if pred.shape != gt.shape:
+        raise ValueError(f"prediction {pred.shape} and ground truth {gt.shape} differ in shape")
+    return np.abs(pred.astype(np.float64) - gt.astype(np.float64))
+
+
 def _errors(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    pred, gt, valid = np.asarray(pred), np.asarray(gt), np.asarray(valid)
-    if not pred.shape == gt.shape == valid.shape:
-        raise ValueError(
-            f"pred, gt and valid must have one shape, got {pred.shape}, {gt.shape}, {valid.shape}"
-        )
-    mask = valid >= 0.5
-    return np.abs(pred[mask].astype(np.float64) - gt[mask].astype(np.float64))
+    valid = np.asarray(valid)
+    if valid.shape != np.shape(gt):
+        raise ValueError(f"valid {valid.shape} and ground truth {np.shape(gt)} differ in shape")
+    return absolute_error(pred, gt)[valid >= 0.5]
 
 
 def epe(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:

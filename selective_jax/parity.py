@@ -2,26 +2,25 @@
 
 A fixture is a ``.json`` (meta, the official ``state_dict`` manifest) and an ``.npz``
 beside it (inputs and the official outputs), in the format documented in the
-project's ``tests/fixtures/README.md``. The harness builds the fixture's parameters by
+project's ``tests/fixtures/README.md``; how each model's outputs line up with it is in
+:mod:`selective_jax.models.official`. The harness builds the fixture's parameters by
 its seeded rule, loads them through the checkpoint converter, runs the eval forward
 and one training step, and compares every array the port produces::
 
     python -m selective_jax.parity tests/fixtures/selective_raft.json
 
 It prints one row per array (max abs error, tolerance, pass) and exits 1 if any row
-fails. This is the only place where the official sign convention of Selective-RAFT
-(negative disparity) appears: outputs are converted to it before comparison.
+fails. Outputs are converted to the official layout and sign before comparison.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import sys
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -29,8 +28,7 @@ import numpy as np
 from flax import traverse_util
 
 from selective_jax.convert import convert_state_dict, flax_target_for, to_torch_layout
-from selective_jax.loss import sequence_loss
-from selective_jax.models import ModelSpec, get_model_spec
+from selective_jax.models.registry import ModelSpec, get_model_spec
 
 FORWARD_TOL = 2e-4  # of max(1, max|ref|)
 LOSS_RTOL = 1e-4
@@ -80,114 +78,6 @@ def fixture_state_dict(manifest: list, seed: int) -> dict[str, np.ndarray]:
     return state
 
 
-def nchw(x: jax.Array) -> np.ndarray:
-    """NHWC (or NDHWC) -> PyTorch's channel-first layout."""
-    x = np.asarray(x)
-    return np.moveaxis(x, -1, 1)
-
-
-@dataclasses.dataclass(frozen=True)
-class ParityAdapter:
-    """How one model's outputs line up with a fixture's arrays.
-
-    ``forward``: (model, variables, image1, image2, iters) -> {fixture name: array in
-    the official layout and sign}. ``train_loss``: (model, params, other variables,
-    batch, iters) -> scalar loss of the official training step.
-    """
-
-    forward: Callable[..., dict[str, np.ndarray]]
-    train_loss: Callable[..., jax.Array]
-
-
-def _raft_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:
-    out, state = model.apply(
-        variables, image1, image2, iters=iters, test_mode=False, mutable=["intermediates"]
-    )
-    inter = state["intermediates"]
-    step = inter["refinement"]
-    arrays = {
-        "disp_up": -np.asarray(out["disp_preds"])[:, 0],
-        "delta_disp": -np.asarray(step["delta_disp"][0])[:, 0],
-        "lookup0": nchw(step["lookup"][0][0]),
-        "lookup_last": nchw(step["lookup"][0][-1]),
-        "mask_last": nchw(step["mask"][0][-1]),
-        "fmap1": nchw(inter["fmap1"][0]),
-        "fmap2": nchw(inter["fmap2"][0]),
-    }
-    for name in ("net", "inp", "att"):
-        for level, value in enumerate(inter[name][0]):
-            arrays[f"{name}{level}"] = nchw(value)
-    return arrays
-
-
-def _raft_train_loss(model, params, others, batch, iters):
-    out = model.apply(
-        {"params": params, **others}, batch["image1"], batch["image2"], iters=iters, train=True
-    )
-    return sequence_loss(out["disp_preds"], batch["disp"], batch["valid"])[0]
-
-
-def _parity_jit(fn: Callable) -> Callable:
-    """``jax.jit`` for a parity forward (op-by-op dispatch of the 3D aggregation is slow).
-
-    On CPU it compiles with XLA's Eigen convolutions instead of its default YNNPACK
-    kernels, whose float32 accumulation is less accurate (a 3x3, 128-channel conv of
-    values ~50: max error 1.6e-4 against 2.5e-4; PyTorch's CPU kernels 0.7e-4). The
-    fixture's 2e-4 tolerance on the tanh hidden states, whose pre-activations reach
-    ~400, needs it. This chooses arithmetic only: ``--float64`` is the exactness check.
-    """
-    options = {"xla_cpu_experimental_ynn_fusion_type": ""} if jax.default_backend() == "cpu" else None
-    return jax.jit(fn, compiler_options=options)
-
-
-def _igev_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:
-    apply = _parity_jit(functools.partial(model.apply, iters=iters, test_mode=False, mutable=["intermediates"]))
-    out, state = apply(variables, image1, image2)
-    inter = state["intermediates"]
-    step = inter["refinement"]
-    arrays = {
-        "init_disp_up": np.asarray(out["init_disp"])[:, None],
-        "disp_up": np.asarray(out["disp_preds"])[:, 0],
-        "delta_disp": np.asarray(step["delta_disp"][0])[:, 0],
-        "lookup0": nchw(step["lookup"][0][0]),
-        "lookup_last": nchw(step["lookup"][0][-1]),
-        "mask_last": nchw(step["mask_feat"][0][-1]),
-    }
-    for name in ("stem_2x", "match_left", "match_right", "gwc_volume", "geo_volume"):
-        arrays[name] = nchw(inter[name][0])
-    for name in ("feature_left", "net", "inp", "att"):
-        for level, value in enumerate(inter[name][0]):
-            arrays[f"{name}{level}"] = nchw(value)
-    return arrays
-
-
-def _igev_train_loss(model, params, others, batch, iters):
-    def loss(params, others, batch):
-        # Training mode updates the 3D batch norms' running averages; the loss ignores them.
-        out, _ = model.apply(
-            {"params": params, **others}, batch["image1"], batch["image2"], iters=iters,
-            train=True, mutable=["batch_stats"],
-        )
-        return sequence_loss(
-            out["disp_preds"], batch["disp"], batch["valid"], init_disp=out["init_disp"],
-            max_disp=model.config.max_disp,
-        )[0]
-
-    # Forward and loss compiled as one program, the batch and the running statistics
-    # as constants. The float32 gradient of the feature network's 1/32 transposed conv
-    # is fragile on XLA:CPU: on a fixture with n_gru_layers=2, corr_levels=3 and
-    # corr_radius=3 it lands 1.1x the official code's own float32-float64 distance
-    # this way, 11x with the loss dispatched op by op or the batch passed as jit
-    # arguments (the float64 port matches the official float64 gradient either way).
-    return jax.jit(lambda params: loss(params, others, batch))(params)
-
-
-ADAPTERS: dict[str, ParityAdapter] = {
-    "selective_raft": ParityAdapter(_raft_forward, _raft_train_loss),
-    "selective_igev": ParityAdapter(_igev_forward, _igev_train_loss),
-}
-
-
 @dataclasses.dataclass(frozen=True)
 class Row:
     name: str
@@ -217,8 +107,8 @@ def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> 
     """
     meta = fixture.meta
     spec: ModelSpec = get_model_spec(meta["model"])
-    adapter = ADAPTERS[spec.name]
-    config = spec.config_cls.from_official_args(meta["arch"], dtype=dtype)
+    adapter = spec.family.parity
+    config = spec.config_from_official(meta["arch"], dtype=dtype)
     real = jnp.float64 if dtype == "float64" else jnp.float32
     model = spec.build(config)
     variables = convert_state_dict(fixture_state_dict(fixture.manifest, meta["seed"]), spec, config)
@@ -244,7 +134,7 @@ def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> 
         "valid": jnp.asarray(arrays["valid_gt"][None]),
     }
     loss, grads = jax.value_and_grad(adapter.train_loss, argnums=1)(
-        model, params, others, batch, meta["train_iters"]
+        model, params, others, batch, meta["train_iters"], spec.loss_max_disp(config)
     )
     ref_loss = float(arrays["train_loss"])
     rows.append(Row("train_loss", abs(float(loss) - ref_loss), LOSS_RTOL * abs(ref_loss), "train"))

@@ -34,7 +34,6 @@ import argparse
 import contextlib
 import dataclasses
 import glob
-import math
 import os
 import sys
 from pathlib import Path
@@ -42,70 +41,25 @@ from typing import Any, Iterator, Sequence
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
 from selective_jax import metrics, visualize
-from selective_jax.config import ConfigError
-from selective_jax.convert import (
-    CheckpointError,
-    convert_state_dict,
-    load_checkpoint,
-    load_torch_state_dict,
-    save_checkpoint,
-)
+from selective_jax.convert import convert_state_dict, save_checkpoint
 from selective_jax.data import frame_io
-from selective_jax.data.errors import DatasetError
-from selective_jax.models import MODELS, ModelSpec, get_model_spec
+from selective_jax.errors import DatasetError, UserError
+from selective_jax.inference import Forward, Padding, load_model, pad_to_multiple, unpad
+from selective_jax.models.registry import MODELS, ModelSpec, get_model_spec
 
-PAD_MULTIPLE = 32  # the official evaluation and demo pad to multiples of 32
 OUTPUT_KINDS = ("color", "npy", "pfm", "kitti", "attention")
 EXAMPLES = ("motorcycle",)
 KITTI_SCALE = 256.0
 FIXTURES = Path(__file__).resolve().parent.parent / "tests" / "fixtures"
 
 
-class PredictError(ValueError):
+class PredictError(UserError):
     """Input the command cannot predict from; the message is one line naming the file
     (or flag) and what to do."""
-
-
-# ---------------------------------------------------------------------------- padding
-
-
-@dataclasses.dataclass(frozen=True)
-class Padding:
-    """Pixels added on each side of an image."""
-
-    top: int
-    bottom: int
-    left: int
-    right: int
-
-
-def padding_for(height: int, width: int, multiple: int = PAD_MULTIPLE) -> Padding:
-    """The official evaluation's padding: up to the next multiple, half on each side,
-    the odd pixel at the bottom and at the right."""
-    pad_h, pad_w = -height % multiple, -width % multiple
-    return Padding(pad_h // 2, pad_h - pad_h // 2, pad_w // 2, pad_w - pad_w // 2)
-
-
-def pad_to_multiple(image: np.ndarray, multiple: int = PAD_MULTIPLE) -> tuple[np.ndarray, Padding]:
-    """Pad (..., H, W, C) images by edge replication to multiples of ``multiple``."""
-    padding = padding_for(image.shape[-3], image.shape[-2], multiple)
-    widths = [(0, 0)] * (image.ndim - 3) + [
-        (padding.top, padding.bottom),
-        (padding.left, padding.right),
-        (0, 0),
-    ]
-    return np.pad(image, widths, mode="edge"), padding
-
-
-def unpad(array: np.ndarray, padding: Padding) -> np.ndarray:
-    """Crop the padding off (..., H, W) maps."""
-    height, width = array.shape[-2:]
-    return array[..., padding.top:height - padding.bottom, padding.left:width - padding.right]
 
 
 # -------------------------------------------------------------------------- predictor
@@ -121,7 +75,8 @@ class Prediction:
 
 
 class Predictor:
-    """A model with its weights, compiled once per padded batch shape and reused.
+    """A model with its weights and a :class:`~selective_jax.inference.Forward`, compiled
+    once per padded batch shape and reused.
 
     ``attention=True`` also returns the CSA attention maps (the model's
     ``intermediates/att``), upsampled bilinearly to the image size.
@@ -134,50 +89,21 @@ class Predictor:
         self.config = config
         self.iters = iters
         self.attention = attention
-        self.multiple = math.lcm(PAD_MULTIPLE, spec.size_multiple(config))
-        self._model = spec.build(config)
+        self.forward = Forward(spec, config, iters, attention)
+        self.multiple = self.forward.multiple
         self._variables = jax.device_put(variables)
-        self._executables: dict[tuple[tuple[int, ...], str], Any] = {}
 
     @property
     def compiled_shapes(self) -> tuple[tuple[int, ...], ...]:
         """The padded (batch, height, width, 3) shapes compiled so far."""
-        return tuple(shape for shape, _ in self._executables)
+        return self.forward.compiled_shapes
 
     @property
     def attention_levels(self) -> int:
-        """How many GRU levels use an attention map (the SRUs that run)."""
-        return getattr(self.config, "n_gru_layers", 3)
-
-    def _forward(self, variables, left, right):
-        left, right = left.astype(jnp.float32), right.astype(jnp.float32)
-        if not self.attention:
-            disparity = self._model.apply(variables, left, right, iters=self.iters, test_mode=True)
-            return disparity.astype(jnp.float32), ()
-        disparity, state = self._model.apply(
-            variables, left, right, iters=self.iters, test_mode=True, mutable=["intermediates"]
-        )
-        if "att" not in state["intermediates"]:
-            raise PredictError(
-                f"{self.spec.name} does not expose CSA attention maps: drop 'attention' from --outputs"
-            )
-        (levels,) = state["intermediates"]["att"]
-        maps = tuple(level[..., 0].astype(jnp.float32) for level in levels[: self.attention_levels])
-        return disparity.astype(jnp.float32), maps
-
-    @staticmethod
-    def _key(shape: tuple[int, ...], dtype: np.dtype) -> tuple[tuple[int, ...], str]:
-        return tuple(shape), np.dtype(dtype).name
-
-    def _executable(self, shape: tuple[int, ...], dtype: np.dtype):
-        key = self._key(shape, dtype)
-        if key not in self._executables:
-            image = jax.ShapeDtypeStruct(shape, dtype)
-            self._executables[key] = jax.jit(self._forward).lower(self._variables, image, image).compile()
-        return self._executables[key]
+        return self.forward.attention_levels
 
     def is_compiled(self, shape: tuple[int, ...], dtype: np.dtype) -> bool:
-        return self._key(shape, dtype) in self._executables
+        return self.forward.is_compiled(shape, dtype)
 
     def run_padded(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
         """Predict (B, H, W, 3) images whose size is already a multiple of ``self.multiple``.
@@ -185,23 +111,11 @@ class Predictor:
         Returns the disparity (B, H, W) and the attention maps at their own resolution
         (B, H / 4, W / 4) etc. (empty without ``attention``).
         """
-        if left.ndim != 4 or left.shape[-1] != 3 or left.shape != right.shape:
-            raise PredictError(
-                f"run_padded takes two (batch, height, width, 3) arrays of one shape, got "
-                f"{left.shape} and {right.shape}"
-            )
-        height, width = left.shape[1:3]
-        if height % self.multiple or width % self.multiple:
-            raise PredictError(f"{height}x{width} is not a multiple of {self.multiple}: pad it first (pad_to_multiple)")
         try:
-            disparity, maps = self._executable(left.shape, left.dtype)(self._variables, left, right)
-            return np.asarray(disparity), tuple(np.asarray(m) for m in maps)
-        except jax.errors.JaxRuntimeError as error:
-            first_line = str(error).strip().splitlines()[0]
-            raise PredictError(
-                f"the model failed on a batch of shape {left.shape} ({first_line}); "
-                "try a smaller --batch-size or --precision bfloat16"
-            ) from None
+            result = self.forward(self._variables, left, right)
+        except UserError as error:
+            raise PredictError(str(error)) from None
+        return result.disparity[0], result.attention
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> Prediction:
         """Predict (H, W, 3) or (B, H, W, 3) RGB images in [0, 255] of any size."""
@@ -246,53 +160,22 @@ def load_predictor(
     max_disp: int | None = None,
     attention: bool = False,
 ) -> Predictor:
-    """A Predictor from a converted checkpoint or an official ``.pth`` (``model`` needed).
+    """A Predictor from a converted checkpoint or an official ``.pth`` (its model told from
+    its keys unless ``model`` says it).
 
     ``precision`` sets the config's compute dtype (the weights stay float32);
-    ``max_disp`` sets the config's ``max_disp`` where the model has one (Selective-IGEV)."""
-    path = Path(checkpoint)
+    ``max_disp`` sets the config's ``max_disp`` where the model has one (the IGEV family)."""
     try:
-        if path.suffix in (".pth", ".pt"):
-            spec, config, variables = _load_official(path, model)
-        else:
-            spec, config, variables = load_checkpoint(path)
-            if model is not None and model != spec.name:
-                raise PredictError(
-                    f"--checkpoint {path} holds a {spec.name} checkpoint, not {model}: "
-                    f"pass --model {spec.name} (or leave --model out) or a {model} checkpoint"
-                )
+        loaded = load_model(checkpoint, model)
         overrides: dict[str, Any] = {"dtype": precision}
-        if max_disp is not None and hasattr(config, "max_disp"):
+        if max_disp is not None and hasattr(loaded.config, "max_disp"):
             overrides["max_disp"] = max_disp
-        config = dataclasses.replace(config, **overrides)
+        config = dataclasses.replace(loaded.config, **overrides)
+        return Predictor(loaded.spec, config, loaded.variables, iters=iters, attention=attention)
     except PredictError:
         raise
-    except (CheckpointError, ConfigError) as error:
-        raise PredictError(str(error)) from None
-    except ValueError as error:  # an unknown model name from the registry
-        raise PredictError(f"--model: {error}") from None
-    return Predictor(spec, config, variables, iters=iters, attention=attention)
-
-
-def _load_official(path: Path, model: str | None) -> tuple[ModelSpec, Any, Any]:
-    """An official ``.pth`` for ``model`` (default architecture); one that fits another
-    registered model instead is named as such."""
-    if model is None:
-        raise PredictError(f"--checkpoint {path}: say which model this official checkpoint is for (--model)")
-    spec = get_model_spec(model)
-    state = load_torch_state_dict(path)
-    try:
-        return spec, spec.config_cls(), convert_state_dict(state, spec, spec.config_cls())
-    except CheckpointError as error:
-        for other in (MODELS[name] for name in sorted(MODELS) if name != spec.name):
-            try:
-                convert_state_dict(state, other, other.config_cls())
-            except CheckpointError:
-                continue
-            raise PredictError(
-                f"--checkpoint {path} is a {other.name} checkpoint, not {spec.name}: pass --model {other.name}"
-            ) from None
-        raise PredictError(f"--checkpoint {path}: {error}") from None
+    except UserError as error:
+        raise PredictError(f"--checkpoint {checkpoint}: {error}") from None
 
 
 # ---------------------------------------------------------------------------- inputs
@@ -539,7 +422,7 @@ def write_kitti_png(path: str | Path, disparity: np.ndarray) -> None:
 def level_names(predictor: Predictor) -> list[str]:
     """``gru04``, ``gru08``, ``gru16``: the official names of the GRU levels, by their
     downsampling factor."""
-    finest = 2 ** getattr(predictor.config, "n_downsample", 2)
+    finest = 2 ** predictor.config.n_downsample
     return [f"gru{finest * 2**level:02d}" for level in range(predictor.attention_levels)]
 
 
@@ -590,26 +473,23 @@ def format_metrics(name: str, values: dict[str, float]) -> str:
 
 
 def make_demo_checkpoint(path: str | Path, model: str = "selective_raft") -> Path:
-    """Write a RANDOM-weighted checkpoint: the reference fixture's seeded parameters,
-    loaded through the converter as an official checkpoint would be. Not a trained model."""
+    """Write a RANDOM-weighted checkpoint, not a trained model: the reference fixture's
+    seeded parameters, loaded through the converter as an official checkpoint would be,
+    or, for a model without a fixture (the ablations), its seeded initialisation."""
+    spec = get_model_spec(model)
     fixture_path = FIXTURES / f"{model}.json"
-    if not fixture_path.exists():
-        raise PredictError(
-            f"{fixture_path}: no reference fixture for {model}; the demo checkpoint is built from "
-            "tests/fixtures in a clone of the repository"
-        )
-    from selective_jax.parity import Fixture, fixture_state_dict
+    if fixture_path.exists():
+        from selective_jax.parity import Fixture, fixture_state_dict
 
-    fixture = Fixture.load(fixture_path)
-    try:
-        spec = get_model_spec(fixture.meta["model"])
-    except ValueError as error:
-        raise PredictError(f"--model: {error}") from None
-    config = spec.config_cls.from_official_args(fixture.meta["arch"])
-    try:
-        variables = convert_state_dict(fixture_state_dict(fixture.manifest, fixture.meta["seed"]), spec, config)
-    except CheckpointError as error:
-        raise PredictError(f"{fixture_path}: {error}") from None
+        fixture = Fixture.load(fixture_path)
+        config = spec.config_from_official(fixture.meta["arch"])
+        try:
+            variables = convert_state_dict(fixture_state_dict(fixture.manifest, fixture.meta["seed"]), spec, config)
+        except UserError as error:
+            raise PredictError(f"{fixture_path}: {error}") from None
+    else:
+        config = spec.config()
+        variables = spec.init(config)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(path, spec, config, variables)
     return Path(path)
@@ -621,7 +501,8 @@ def make_demo_checkpoint(path: str | Path, model: str = "selective_raft") -> Pat
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m selective_jax.predict",
-        description="Predict disparity maps from rectified stereo pairs with Selective-RAFT or Selective-IGEV.",
+        description="Predict disparity maps from rectified stereo pairs with any registered model "
+                    "(python -m selective_jax.models lists them).",
     )
     inputs = parser.add_argument_group("input")
     inputs.add_argument("--left", nargs="+", metavar="FILE_OR_GLOB", help="left images (files or quoted globs)")
@@ -633,11 +514,12 @@ def build_parser() -> argparse.ArgumentParser:
     model = parser.add_argument_group("model")
     model.add_argument("--checkpoint", metavar="PATH",
                        help="a converted checkpoint (.msgpack, from python -m selective_jax.convert) or an official .pth (needs torch)")
-    model.add_argument("--model", help="selective_igev or selective_raft; read from a converted checkpoint, required for a .pth")
+    model.add_argument("--model", choices=sorted(MODELS),
+                       help="the registered model; read from a converted checkpoint, told from an official .pth's keys")
     model.add_argument("--iters", type=int, default=32, help="refinement iterations (default 32, the official evaluation's)")
     model.add_argument("--max-disp", type=int, metavar="PX",
-                       help="Selective-IGEV: range of its geometry encoding volume (config max_disp; default the checkpoint's, 192). "
-                            "Selective-RAFT has no such limit and ignores it for prediction. For both, the default colour range "
+                       help="the IGEV family: range of its geometry encoding volume (config max_disp; default the checkpoint's, 192). "
+                            "The RAFT family has no such limit and ignores it for prediction. For both, the default colour range "
                             "becomes [0, PX]")
     model.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
                        help="compute dtype (weights stay float32; coordinates and correlation run in float32)")
@@ -697,7 +579,7 @@ def main(argv: list[str] | None = None) -> int:
                 values = metrics.pair_metrics(result.prediction.disparity, *result.ground_truth)
                 scores.append(values)
                 tqdm.write(format_metrics(result.pair.name, values), file=sys.stdout)
-    except PredictError as error:
+    except UserError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     if len(scores) > 1:

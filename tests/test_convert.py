@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from selective_jax import convert, parity
-from selective_jax.config import SelectiveRAFTConfig
 from selective_jax.convert import CheckpointError, convert_state_dict, load_checkpoint
-from selective_jax.models import SELECTIVE_RAFT
+from selective_jax.models.registry import get_model_spec
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_raft.json"
+SELECTIVE_RAFT = get_model_spec("selective_raft")
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,7 @@ def official_state():
 
 @pytest.fixture(scope="module")
 def converted(official_state):
-    return convert_state_dict(official_state, SELECTIVE_RAFT, SelectiveRAFTConfig())
+    return convert_state_dict(official_state, SELECTIVE_RAFT, SELECTIVE_RAFT.config())
 
 
 def test_kernels_are_transposed_once_and_stats_land_in_batch_stats(official_state, converted):
@@ -47,7 +47,7 @@ def test_kernels_are_transposed_once_and_stats_land_in_batch_stats(official_stat
 
 def test_data_parallel_prefix_is_stripped(official_state, converted):
     wrapped = {f"module.{k}": v for k, v in official_state.items()}
-    again = convert_state_dict(wrapped, SELECTIVE_RAFT, SelectiveRAFTConfig())
+    again = convert_state_dict(wrapped, SELECTIVE_RAFT, SELECTIVE_RAFT.config())
     np.testing.assert_array_equal(
         again["params"]["sam"]["samconv"]["kernel"], converted["params"]["sam"]["samconv"]["kernel"]
     )
@@ -59,7 +59,7 @@ def test_missing_unexpected_and_misshaped_keys_are_named(official_state):
     broken["update_block.extra_head.weight"] = np.zeros((3, 3, 1, 1), np.float32)
     broken["fnet.conv2.weight"] = np.zeros((128, 128, 1, 1), np.float32)
     with pytest.raises(CheckpointError) as error:
-        convert_state_dict(broken, SELECTIVE_RAFT, SelectiveRAFTConfig())
+        convert_state_dict(broken, SELECTIVE_RAFT, SELECTIVE_RAFT.config())
     message = str(error.value)
     assert "1 missing: params/cnet/layer4_1/conv2/bias" in message
     assert "1 unexpected: update_block.extra_head.weight" in message
@@ -70,12 +70,12 @@ def test_aliases_with_different_values_are_refused(official_state):
     broken = dict(official_state)
     broken["cnet.layer3.0.downsample.1.weight"] = broken["cnet.layer3.0.norm3.weight"] + 1
     with pytest.raises(CheckpointError, match="aliases with different values: cnet.layer3.0"):
-        convert_state_dict(broken, SELECTIVE_RAFT, SelectiveRAFTConfig())
+        convert_state_dict(broken, SELECTIVE_RAFT, SELECTIVE_RAFT.config())
 
 
 def test_checkpoint_for_another_architecture_is_refused(official_state):
     with pytest.raises(CheckpointError, match="mis-shaped"):
-        convert_state_dict(official_state, SELECTIVE_RAFT, SelectiveRAFTConfig(corr_levels=2))
+        convert_state_dict(official_state, SELECTIVE_RAFT, SELECTIVE_RAFT.config(corr_levels=2))
 
 
 def test_pth_converts_on_the_command_line_and_loads_without_torch(tmp_path, official_state, converted):
@@ -84,7 +84,7 @@ def test_pth_converts_on_the_command_line_and_loads_without_torch(tmp_path, offi
     out = tmp_path / "converted.msgpack"
     assert convert.main([str(pth), str(out), "--model", "selective_raft"]) == 0
     spec, config, variables = load_checkpoint(out)
-    assert spec.name == "selective_raft" and config == SelectiveRAFTConfig()
+    assert spec.name == "selective_raft" and config == SELECTIVE_RAFT.config()
     np.testing.assert_array_equal(
         variables["params"]["refinement"]["update_block"]["gru04"]["large_gru"]["convq"]["kernel"],
         converted["params"]["refinement"]["update_block"]["gru04"]["large_gru"]["convq"]["kernel"],
@@ -103,17 +103,15 @@ def test_bad_checkpoint_files_get_clear_errors(tmp_path, converted, capsys):
     with pytest.raises(CheckpointError, match="not a selective-jax checkpoint"):
         load_checkpoint(garbage)
     good = tmp_path / "good.msgpack"
-    convert.save_checkpoint(good, SELECTIVE_RAFT, SelectiveRAFTConfig(), converted)
+    convert.save_checkpoint(good, SELECTIVE_RAFT, SELECTIVE_RAFT.config(), converted)
     truncated = tmp_path / "truncated.msgpack"
     truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     with pytest.raises(CheckpointError, match="not a selective-jax checkpoint"):
         load_checkpoint(truncated)
     with pytest.raises(CheckpointError, match="holds a selective_raft checkpoint, not selective_igev"):
         load_checkpoint(good, model="selective_igev")
-    with pytest.raises(CheckpointError, match="say which model"):
-        load_checkpoint(_touch(tmp_path / "x.pth"))
     corrupt = _touch(tmp_path / "corrupt.pth")
-    assert convert.main([str(corrupt), str(tmp_path / "o.msgpack")]) == 1
+    assert convert.main([str(corrupt), str(tmp_path / "o.msgpack")]) == 2
     assert "could not read" in capsys.readouterr().err
 
 

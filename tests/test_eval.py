@@ -18,11 +18,10 @@ import pytest
 from flax import traverse_util
 
 from selective_jax import evaluation
-from selective_jax.config import SelectiveRAFTConfig
 from selective_jax.convert import save_checkpoint
 from selective_jax.data import frame_io
+from selective_jax.inference import Forward
 from selective_jax.evaluation import (
-    SweepForward,
     aggregate,
     canny_edges,
     eth3d_protocol,
@@ -31,10 +30,10 @@ from selective_jax.evaluation import (
     pair_stats,
     sceneflow_protocol,
 )
-from selective_jax.models import get_model_spec
+from selective_jax.models.registry import get_model_spec
 
 REPO = Path(__file__).resolve().parent.parent
-TINY_RAFT = SelectiveRAFTConfig(hidden_dim=32, n_gru_layers=2, corr_levels=2, corr_radius=2,
+TINY_RAFT = get_model_spec("selective_raft").config(hidden_dim=32, n_gru_layers=2, corr_levels=2, corr_radius=2,
                                 encoder_dims=(32, 48, 64), feature_dim=64)
 # Not multiples of 32: padded to 64x96, 9 rows on top, 10 at the bottom, 13 on each side.
 H, W = 45, 70
@@ -262,21 +261,22 @@ def test_sweep_forward_pads_crops_and_matches_separate_runs():
         for k in (1, 2)}
     assert np.abs(separate[2] - separate[1]).max() > 1e-3  # the second iteration changes something
 
-    sweep = SweepForward(spec, TINY_RAFT, variables, [2, 1])
+    sweep = Forward(spec, TINY_RAFT, [2, 1])
     assert sweep.iters == (1, 2) and sweep.multiple == 32
     source = [{"name": "pair", "left": left[0], "right": right[0], "disp": np.zeros((H, W), np.float32),
                "valid": np.ones((H, W), np.float32)}]
-    result = evaluation.evaluate(sceneflow_protocol(), source, sweep, progress=False)
+    result = evaluation.evaluate(sceneflow_protocol(), source, sweep, variables, progress=False)
     assert sweep.compile_seconds.keys() == {"64x96"}
     for k in (1, 2):
         # With zero ground truth the EPE is the mean |prediction| over the |gt| < 192 mask.
         assert result.results[k]["epe"] == pytest.approx(np.abs(separate[k]).mean(), rel=1e-4)
-    disparities, seconds = sweep(padded_left, padded_right)
-    assert disparities.shape == (2, 1, 64, 96) and seconds > 0
+    swept = sweep(variables, padded_left, padded_right)
+    assert swept.disparity.shape == (2, 1, 64, 96) and swept.seconds > 0
     for index, k in enumerate((1, 2)):
-        np.testing.assert_allclose(disparities[index][:, 9:54, 13:83], separate[k], atol=1e-3)
-    single = SweepForward(spec, TINY_RAFT, variables, [2])
-    np.testing.assert_allclose(single(padded_left, padded_right)[0][0][:, 9:54, 13:83], separate[2], atol=1e-3)
+        np.testing.assert_allclose(swept.disparity[index][:, 9:54, 13:83], separate[k], atol=1e-3)
+    single = Forward(spec, TINY_RAFT, 2)
+    np.testing.assert_allclose(single(variables, padded_left, padded_right).disparity[0][:, 9:54, 13:83],
+                               separate[2], atol=1e-3)
 
 
 # ---------------------------------------------------------------------- end to end

@@ -6,7 +6,6 @@ import dataclasses
 import json
 from pathlib import Path
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,14 +13,16 @@ import pytest
 from flax import traverse_util
 
 from selective_jax import parity
-from selective_jax.config import ConfigError, SelectiveIGEVConfig
-from selective_jax.conv_blocks import BatchNorm3d, ConvTranspose
+from selective_jax.errors import ConfigError
+from selective_jax.models.config import IGEVConfig
+from selective_jax.parts.conv_blocks import BatchNorm3d, ConvTranspose
 from selective_jax.convert import CheckpointError, convert_state_dict, load_backbone, to_flax_layout
-from selective_jax.igev import SelectiveIGEV
-from selective_jax.mobilenet import FEATURE_GROUPS
-from selective_jax.models import SELECTIVE_IGEV
+from selective_jax.models.igev import IGEVStereo
+from selective_jax.models.registry import get_model_spec
+from selective_jax.parts.mobilenet import FEATURE_GROUPS
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_igev.json"
+SELECTIVE_IGEV = get_model_spec("selective_igev")
 INPUTS = ("image1", "image2", "disp_gt", "valid_gt")
 
 
@@ -42,7 +43,7 @@ def official_state(igev_fixture):
 
 @pytest.fixture(scope="module")
 def converted(official_state):
-    return convert_state_dict(official_state, SELECTIVE_IGEV, SelectiveIGEVConfig())
+    return convert_state_dict(official_state, SELECTIVE_IGEV, SELECTIVE_IGEV.config())
 
 
 def test_every_parity_row_passes(parity_rows):
@@ -56,15 +57,15 @@ def test_parity_covers_every_array_of_the_fixture(parity_rows, igev_fixture):
 
 
 def test_fixture_arch_is_the_default_config(igev_fixture):
-    assert SelectiveIGEVConfig.from_official_args(igev_fixture.meta["arch"]) == SelectiveIGEVConfig()
+    assert SELECTIVE_IGEV.config_from_official(igev_fixture.meta["arch"]) == SELECTIVE_IGEV.config()
 
 
 def test_trainable_parameter_count(igev_fixture):
     """13,140,932 as the paper and the official count: the Flax model holds all of them
     but the 16 of a BatchNorm3d that the official hourglass builds and never applies."""
-    shapes = SELECTIVE_IGEV.variable_shapes(SelectiveIGEVConfig())
+    shapes = SELECTIVE_IGEV.variable_shapes(SELECTIVE_IGEV.config())
     count = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(shapes["params"]))
-    unused = SELECTIVE_IGEV.unused_prefixes(SelectiveIGEVConfig())
+    unused = SELECTIVE_IGEV.keys.unused_prefixes(SELECTIVE_IGEV.config())
     never_applied = sum(
         int(np.prod(shape))
         for key, shape, _, alias in igev_fixture.manifest
@@ -75,9 +76,9 @@ def test_trainable_parameter_count(igev_fixture):
 
 
 def test_config_round_trips_through_json_and_validates():
-    config = SelectiveIGEVConfig(hidden_dims=[96, 96, 96], max_disp=768, n_gru_layers=2)
+    config = SELECTIVE_IGEV.config(hidden_dims=[96, 96, 96], max_disp=768, n_gru_layers=2)
     assert config.hidden_dims == (96, 96, 96)
-    assert SelectiveIGEVConfig(**json.loads(json.dumps(dataclasses.asdict(config)))) == config
+    assert IGEVConfig(**json.loads(json.dumps(dataclasses.asdict(config)))) == config
     for bad, message in (
         ({"hidden_dims": (128, 64, 128)}, "three equal"),
         ({"max_disp": 200}, "multiple of 32"),
@@ -85,7 +86,7 @@ def test_config_round_trips_through_json_and_validates():
         ({"large_kernel_size": 4}, "odd"),
     ):
         with pytest.raises(ConfigError, match=message):
-            SelectiveIGEVConfig(**bad)
+            SELECTIVE_IGEV.config(**bad)
 
 
 def test_converter_names_missing_unexpected_and_misshaped_keys(official_state):
@@ -94,7 +95,7 @@ def test_converter_names_missing_unexpected_and_misshaped_keys(official_state):
     state["cost_agg.agg_9.0.conv.weight"] = np.zeros((8, 8, 1, 1, 1), np.float32)
     state["spx_gru.0.weight"] = np.zeros((64, 9, 3, 3), np.float32)
     with pytest.raises(CheckpointError) as error:
-        convert_state_dict(state, SELECTIVE_IGEV, SelectiveIGEVConfig())
+        convert_state_dict(state, SELECTIVE_IGEV, SELECTIVE_IGEV.config())
     message = str(error.value)
     assert "1 missing: params/cost_agg/agg_0_1/conv/kernel" in message
     assert "1 unexpected: cost_agg.agg_9.0.conv.weight" in message
@@ -133,7 +134,7 @@ def test_imagenet_backbone_loads_into_the_feature_network_alone(official_state, 
     timm = _timm_state_dict(official_state)
     assert "blocks.4.2.conv_pwl.weight" in timm  # the official block3.1.2
     zeros = jax.tree_util.tree_map(
-        lambda leaf: np.zeros(leaf.shape, np.float32), SELECTIVE_IGEV.variable_shapes(SelectiveIGEVConfig())
+        lambda leaf: np.zeros(leaf.shape, np.float32), SELECTIVE_IGEV.variable_shapes(SELECTIVE_IGEV.config())
     )
     loaded = traverse_util.flatten_dict(load_backbone(zeros, timm))
     reference = traverse_util.flatten_dict(converted)
@@ -151,7 +152,7 @@ def test_imagenet_backbone_refuses_a_wrong_state_dict(official_state):
     del timm["blocks.3.2.bn2.running_var"]
     timm["blocks.2.0.conv_dw.weight"] = np.zeros((144, 1, 5, 5), np.float32)
     timm["stem.weight"] = np.zeros((1,), np.float32)
-    variables = SELECTIVE_IGEV.variable_shapes(SelectiveIGEVConfig())
+    variables = SELECTIVE_IGEV.variable_shapes(SELECTIVE_IGEV.config())
     with pytest.raises(CheckpointError) as error:
         load_backbone(variables, timm)
     message = str(error.value)
@@ -161,8 +162,8 @@ def test_imagenet_backbone_refuses_a_wrong_state_dict(official_state):
 
 
 def _lowered_size(iters: int) -> int:
-    config = SelectiveIGEVConfig()
-    model = SelectiveIGEV(config)
+    config = SELECTIVE_IGEV.config()
+    model = IGEVStereo(config)
     image = jnp.zeros((1, 32, 32, 3))
     variables = SELECTIVE_IGEV.variable_shapes(config)
 
@@ -177,7 +178,7 @@ def test_iterations_are_a_scan():
 
 
 def test_image_size_must_be_a_multiple_of_32():
-    model = SelectiveIGEV(SelectiveIGEVConfig())
+    model = IGEVStereo(SELECTIVE_IGEV.config())
     image = jnp.zeros((1, 48, 64, 3))
     with pytest.raises(ValueError, match="not divisible by 32"):
         jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), image, image, iters=1))

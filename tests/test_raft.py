@@ -11,13 +11,16 @@ import numpy as np
 import pytest
 
 from selective_jax import parity
-from selective_jax.config import ConfigError, SelectiveRAFTConfig
+from selective_jax.errors import ConfigError
+from selective_jax.models.config import RAFTConfig
 from selective_jax.convert import convert_state_dict
-from selective_jax.correlation import correlation_pyramid, correlation_volume, lookup_pyramid
-from selective_jax.models import SELECTIVE_RAFT
-from selective_jax.raft import SelectiveRAFT
+from selective_jax.parts.correlation import correlation_pyramid, correlation_volume, lookup_pyramid
+from selective_jax.models import official
+from selective_jax.models.raft import RAFTStereo
+from selective_jax.models.registry import get_model_spec
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_raft.json"
+SELECTIVE_RAFT = get_model_spec("selective_raft")
 
 
 @pytest.fixture(scope="module")
@@ -48,29 +51,29 @@ def test_parity_detects_a_wrong_parameter(raft_fixture):
     manifest = raft_fixture.manifest
     state = parity.fixture_state_dict(manifest, raft_fixture.meta["seed"])
     state["update_block.disp_head.conv2.bias"] = state["update_block.disp_head.conv2.bias"] + 0.5
-    config = SelectiveRAFTConfig.from_official_args(raft_fixture.meta["arch"])
+    config = SELECTIVE_RAFT.config_from_official(raft_fixture.meta["arch"])
     variables = convert_state_dict(state, SELECTIVE_RAFT, config)
     image1 = jnp.asarray(raft_fixture.arrays["image1"][None], jnp.float32)
     image2 = jnp.asarray(raft_fixture.arrays["image2"][None], jnp.float32)
-    arrays = parity._raft_forward(SelectiveRAFT(config), variables, image1, image2, 2)
+    arrays = official.RAFT_PARITY.forward(RAFTStereo(config), variables, image1, image2, 2)
     ref = raft_fixture.arrays["delta_disp"][:2]
     assert np.max(np.abs(arrays["delta_disp"] - ref)) > 0.4
 
 
 def test_trainable_parameter_count():
-    shapes = SELECTIVE_RAFT.variable_shapes(SelectiveRAFTConfig())
+    shapes = SELECTIVE_RAFT.variable_shapes(SELECTIVE_RAFT.config())
     count = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(shapes["params"]))
     assert count == 11_654_706
 
 
 def test_fixture_arch_is_the_default_config(raft_fixture):
-    assert SelectiveRAFTConfig.from_official_args(raft_fixture.meta["arch"]) == SelectiveRAFTConfig()
+    assert SELECTIVE_RAFT.config_from_official(raft_fixture.meta["arch"]) == SELECTIVE_RAFT.config()
 
 
 def _lowered_size(iters: int) -> int:
-    model = SelectiveRAFT(SelectiveRAFTConfig())
+    model = RAFTStereo(SELECTIVE_RAFT.config())
     image = jnp.zeros((1, 32, 32, 3))
-    variables = SELECTIVE_RAFT.variable_shapes(SelectiveRAFTConfig())
+    variables = SELECTIVE_RAFT.variable_shapes(SELECTIVE_RAFT.config())
 
     def forward(variables, image1, image2):
         return model.apply(variables, image1, image2, iters=iters, test_mode=True)
@@ -86,8 +89,8 @@ def test_iterations_are_a_scan_not_an_unrolled_loop():
 
 @pytest.fixture(scope="module")
 def tiny_variables():
-    config = SelectiveRAFTConfig()
-    model = SelectiveRAFT(config)
+    config = SELECTIVE_RAFT.config()
+    model = RAFTStereo(config)
     image = jnp.zeros((1, 32, 64, 3))
     return model, model.init(jax.random.PRNGKey(0), image, image, iters=1)
 
@@ -150,8 +153,8 @@ def test_bad_input_shapes_are_refused(tiny_variables, shape1, shape2, message):
     ],
 )
 def test_architecture_options_build_and_run(options):
-    config = SelectiveRAFTConfig(**options)
-    model = SelectiveRAFT(config)
+    config = SELECTIVE_RAFT.config(**options)
+    model = RAFTStereo(config)
     size = 2 * SELECTIVE_RAFT.size_multiple(config)
     image = jnp.full((1, size, size, 3), 128.0)
     variables = model.init(jax.random.PRNGKey(0), image, image, iters=1)
@@ -173,13 +176,13 @@ def test_architecture_options_build_and_run(options):
 )
 def test_invalid_configs_are_refused(options, message):
     with pytest.raises(ConfigError, match=message):
-        SelectiveRAFTConfig(**options)
+        SELECTIVE_RAFT.config(**options)
 
 
 def test_fixture_manifest_matches_the_model_with_one_gru_level(raft_fixture):
     """With n_gru_layers=1 the official block never runs gru04: its checkpoint tensors
     (for the 1-level input width) are accepted and dropped, the rest must fit."""
-    config = SelectiveRAFTConfig(n_gru_layers=1)
+    config = SELECTIVE_RAFT.config(n_gru_layers=1)
     expected = SELECTIVE_RAFT.variable_shapes(config)
     assert "gru04" not in expected["params"]["refinement"]["update_block"]
     assert "gru08" not in expected["params"]["refinement"]["update_block"]
@@ -193,5 +196,5 @@ def test_fixture_manifest_matches_the_model_with_one_gru_level(raft_fixture):
 
 
 def test_config_json_round_trip():
-    config = SelectiveRAFTConfig(n_gru_layers=2, dtype="bfloat16")
-    assert SelectiveRAFTConfig(**json.loads(json.dumps(config.__dict__))) == config
+    config = SELECTIVE_RAFT.config(n_gru_layers=2, dtype="bfloat16")
+    assert RAFTConfig(**json.loads(json.dumps(config.__dict__))) == config

@@ -15,11 +15,13 @@ import numpy as np
 import pytest
 
 from configs import smoke
-from selective_jax import parity, training
-from selective_jax.config import SelectiveRAFTConfig
+from selective_jax import parity
+from selective_jax.training import trainer as training
 from selective_jax.convert import convert_state_dict
-from selective_jax.loss import sequence_loss
-from selective_jax.models import SELECTIVE_RAFT, get_model_spec
+from selective_jax.training.loss import sequence_loss
+from selective_jax.models.registry import get_model_spec
+
+SELECTIVE_RAFT = get_model_spec("selective_raft")
 
 ROOT = Path(__file__).parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "selective_raft.json"
@@ -46,8 +48,8 @@ def test_onecycle_schedule_matches_pytorch(step, expected):
 
 def test_train_step_loss_and_gradient_norm_equal_the_official_step():
     fixture = parity.Fixture.load(FIXTURE)
-    # Unrolled: the same function, and much faster on CPU (see SelectiveRAFTConfig).
-    config = SelectiveRAFTConfig.from_official_args(fixture.meta["arch"], unroll_iterations=True)
+    # Unrolled: the same function, and much faster on CPU (see IterativeConfig).
+    config = SELECTIVE_RAFT.config_from_official(fixture.meta["arch"], unroll_iterations=True)
     variables = convert_state_dict(
         parity.fixture_state_dict(fixture.manifest, fixture.meta["seed"]), SELECTIVE_RAFT, config
     )
@@ -92,7 +94,7 @@ def _tiny_variables(model: str, config) -> dict:
 
 def _tiny_trainer(train_iters: int = 2, model: str = "selective_raft", mesh=None, **options):
     spec = get_model_spec(model)
-    config = spec.config_cls(**{**TINY_ARCH[model], "unroll_iterations": True, **options})
+    config = spec.config(**{**TINY_ARCH[model], "unroll_iterations": True, **options})
     schedule = training.onecycle_schedule(1e-3, 200)
     trainer = training.Trainer(spec, config, train_iters, schedule, mesh=mesh)
     variables = _tiny_variables(model, config)
@@ -234,9 +236,9 @@ def test_igev_step_on_two_devices_equals_one_device_in_float64():
 
 
 def _resume_config(workdir: Path) -> str:
-    return f"""
+    return """
 from configs import smoke
-from selective_jax import training
+from selective_jax.training import trainer as training
 config = smoke.get_config()
 config.num_steps = 6
 config.checkpoint_every = 2
@@ -301,7 +303,7 @@ def test_smoke_config_halves_the_validation_error(tmp_path):
 def test_paper_recipes_build_for_both_models(name, steps, crop_raft, crop_igev):
     import importlib
 
-    from selective_jax.models import get_model_spec
+    from selective_jax.models.registry import get_model_spec
 
     module = importlib.import_module(f"configs.{name}")
     assert "python train.py --config configs/" in module.__doc__

@@ -9,6 +9,6 @@ float32 (H, W). Modules: ``frame_io`` (files), ``readers`` (``build_dataset``), 
 and commands: docs/datasets.md.
 """
 
-from selective_jax.data.errors import DatasetError
+from selective_jax.errors import DatasetError
 
 __all__ = ["DatasetError"]

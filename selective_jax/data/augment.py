@@ -15,7 +15,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from selective_jax.data.errors import DatasetError
+from selective_jax.errors import DatasetError
 from selective_jax.data.frame_io import DENSE_MAX_DISPARITY
 
 # As the official augmentor: the data workers are the parallelism, so OpenCV runs single-threaded

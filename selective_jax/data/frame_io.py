@@ -14,7 +14,7 @@ import re
 import cv2
 import numpy as np
 
-from selective_jax.data.errors import DatasetError
+from selective_jax.errors import DatasetError
 
 # The official loader marks dense ground truth with |disparity| >= 1024 as invalid.
 DENSE_MAX_DISPARITY = 1024.0

@@ -12,7 +12,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from selective_jax.data.errors import DatasetError
+from selective_jax.errors import DatasetError
 from selective_jax.data.readers import build_dataset
 
 

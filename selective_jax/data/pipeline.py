@@ -21,7 +21,7 @@ import grain
 import numpy as np
 
 from selective_jax.data import augment as augment_lib
-from selective_jax.data.errors import DatasetError
+from selective_jax.errors import DatasetError
 
 TRAIN_KEYS = ("left", "right", "disp", "valid")
 AUGMENT_KINDS = ("dense", "sparse", "auto", None)

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from selective_jax.data import frame_io
-from selective_jax.data.errors import DatasetError
+from selective_jax.errors import DatasetError
 
 DisparityReader = Callable[[str], "tuple[np.ndarray, np.ndarray]"]
 

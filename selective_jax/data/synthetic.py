@@ -16,7 +16,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from selective_jax.data.errors import DatasetError
+from selective_jax.errors import DatasetError
 
 _PAD = 2  # texture columns kept left of u = 0 for bilinear sampling
 

@@ -18,8 +18,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.conv_blocks import BasicConv, FeatureAttention
-from selective_jax.layers import Dtype
+from selective_jax.parts.conv_blocks import BasicConv, FeatureAttention
+from selective_jax.parts.layers import Dtype
 
 GWC_GROUPS = 8
 
@@ -75,7 +75,7 @@ class Hourglass(nn.Module):
 
         def conv3d(y, out, name, kernel=3, stride=1, deconv=False):
             return BasicConv(
-                out, kernel, stride, kernel // 2 if not deconv else 1, "batch",
+                out, kernel_size=kernel, stride=stride, padding=kernel // 2 if not deconv else 1, norm="batch",
                 deconv=deconv, ndim=3, dtype=self.dtype, name=name,
             )(y, train)
 
@@ -103,5 +103,6 @@ class Hourglass(nn.Module):
 
         # The official conv1_up builds a BatchNorm3d but applies neither it nor an activation.
         return BasicConv(
-            8, 4, 2, 1, "none", deconv=True, ndim=3, activation=False, dtype=self.dtype, name="conv1_up"
+            8, kernel_size=4, stride=2, padding=1, norm="none", deconv=True, ndim=3, activation=False,
+            dtype=self.dtype, name="conv1_up",
         )(conv1)

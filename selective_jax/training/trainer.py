@@ -13,7 +13,7 @@ import functools
 import json
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
 import flax.linen as nn
 import grain
@@ -27,13 +27,15 @@ from flax.training import train_state
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tensorboardX import SummaryWriter
 
+from selective_jax import metrics
 from selective_jax.convert import load_backbone, load_checkpoint, load_torch_state_dict
 from selective_jax.data.mixtures import build_mixture
 from selective_jax.data.pipeline import make_train_iterator
 from selective_jax.data.readers import build_dataset
 from selective_jax.data.synthetic import SyntheticStereo
-from selective_jax.loss import sequence_loss
-from selective_jax.models import ModelSpec, get_model_spec
+from selective_jax.training.loss import sequence_loss
+from selective_jax.inference import Forward, pad_to_multiple, unpad
+from selective_jax.models.registry import ModelSpec, get_model_spec
 
 BATCH_KEYS = ("left", "right", "disp", "valid")
 
@@ -192,38 +194,23 @@ class Trainer:
         }
 
 
-def make_predictor(model: nn.Module, iters: int) -> Callable:
-    """A jitted test-mode forward: (variables, left, right) -> (B, H, W) disparity."""
-
-    @jax.jit
-    def predict(variables, left, right):
-        return model.apply(variables, left, right, iters=iters, test_mode=True)
-
-    return predict
-
-
-def disparity_errors(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, max_disp: float = 192.0):
-    """End-point error and D1 (> 3 px) of one pair over valid pixels with |gt| < max_disp."""
-    mask = (valid >= 0.5) & (np.abs(gt) < max_disp)
-    if not mask.any():
-        return float("nan"), float("nan")
-    error = np.abs(pred - gt)[mask]
-    return float(error.mean()), float((error > 3.0).mean())
-
-
-def validate(predict: Callable, variables, samples, max_disp: float = 192.0) -> dict[str, float]:
-    """Mean per-pair EPE and D1 over ``samples`` (dicts of left/right/disp/valid)."""
+def validate(forward: Forward, variables, samples) -> dict[str, float]:
+    """Mean per-pair EPE and D1 (> 3 px) over ``samples`` (dicts of left/right/disp/valid),
+    each pair's pixels counted where ``valid`` (the loss's validity mask folded in)."""
     epes, d1s = [], []
     for sample in samples:
-        pred = predict(
-            variables,
-            jnp.asarray(sample["left"][None], jnp.float32),
-            jnp.asarray(sample["right"][None], jnp.float32),
-        )
-        epe, d1 = disparity_errors(np.asarray(pred[0]), sample["disp"], sample["valid"], max_disp)
-        epes.append(epe)
-        d1s.append(d1)
+        left, padding = pad_to_multiple(np.asarray(sample["left"])[None], forward.multiple)
+        right, _ = pad_to_multiple(np.asarray(sample["right"])[None], forward.multiple)
+        pred = unpad(forward(variables, left, right).disparity[0, 0], padding)
+        epes.append(metrics.epe(pred, sample["disp"], sample["valid"]))
+        d1s.append(metrics.d1(pred, sample["disp"], sample["valid"]))
     return {"epe": float(np.nanmean(epes)), "d1": float(np.nanmean(d1s))}
+
+
+def validation_masks(samples: list[dict], max_disp: float) -> list[dict]:
+    """Samples whose ``valid`` also drops |gt| >= max_disp, as the loss does."""
+    return [dict(s, valid=((np.asarray(s["valid"]) >= 0.5) & (np.abs(s["disp"]) < max_disp)).astype(np.float32))
+            for s in samples]
 
 
 def mean_metrics(history: list[Mapping[str, jax.Array]]) -> dict[str, float]:
@@ -251,7 +238,13 @@ class Throughput:
 
 
 def model_config_from(spec: ModelSpec, config) -> Any:
-    return spec.config_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.arch.items()})
+    """The model's config: its registry preset with the run config's ``arch`` on top."""
+    return spec.config(**config.arch)
+
+
+def loss_max_disp(spec: ModelSpec, model_config, config) -> float:
+    """The loss's bound on |gt|: the run config's ``max_disp``, or (0) the official training's."""
+    return float(config.max_disp) or spec.loss_max_disp(model_config)
 
 
 def initial_variables(spec: ModelSpec, model_config, config) -> dict:
@@ -259,11 +252,7 @@ def initial_variables(spec: ModelSpec, model_config, config) -> dict:
     official ``.pth`` or another run's workdir (its newest checkpoint).
     ``config.init_backbone`` (an ImageNet ``mobilenetv2_100`` state dict, timm's names)
     initialises Selective-IGEV's backbone."""
-    model = spec.build(model_config)
-    multiple = spec.size_multiple(model_config)
-    image = jnp.zeros((1, 2 * multiple, 2 * multiple, 3), jnp.float32)
-    init = jax.jit(lambda rng: model.init(rng, image, image, iters=1, test_mode=True))
-    variables = init(jax.random.PRNGKey(config.seed))
+    variables = spec.init(model_config, config.seed)
     if config.get("init_backbone"):
         # The official IGEV training starts its MobileNetV2 from ImageNet weights.
         variables = load_backbone(variables, load_torch_state_dict(config.init_backbone))
@@ -337,7 +326,8 @@ def train_and_evaluate(config, workdir: str | Path, until_step: int | None = Non
     if config.batch_size % jax.process_count():
         raise ValueError(f"batch_size {config.batch_size} must divide over {jax.process_count()} processes")
     schedule = onecycle_schedule(config.lr, config.num_steps + 100)
-    trainer = Trainer(spec, model_config, config.train_iters, schedule, config.max_disp)
+    max_disp = loss_max_disp(spec, model_config, config)
+    trainer = Trainer(spec, model_config, config.train_iters, schedule, max_disp)
     optimizer = make_optimizer(schedule, config.weight_decay, config.clip_norm)
     variables = initial_variables(spec, model_config, config)
     state = trainer.replicate(create_train_state(trainer.model, variables, optimizer))
@@ -368,12 +358,12 @@ def train_and_evaluate(config, workdir: str | Path, until_step: int | None = Non
     if is_main:
         (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
     writer = SummaryWriter(str(workdir / "tensorboard")) if is_main else None
-    predict = make_predictor(trainer.model, config.valid_iters)
-    samples = validation_samples(config)
+    forward = Forward(spec, model_config, config.valid_iters)
+    samples = validation_masks(validation_samples(config), max_disp)
     summary_path = workdir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     if "epe_before" not in summary:
-        before = validate(predict, _eval_variables(state), samples, config.max_disp)
+        before = validate(forward, _eval_variables(state), samples)
         summary.update(epe_before=before["epe"], d1_before=before["d1"])
         if is_main:
             write_json(summary_path, summary)
@@ -405,16 +395,16 @@ def train_and_evaluate(config, workdir: str | Path, until_step: int | None = Non
             manager.save(done, args=ocp.args.Composite(
                 state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(iterator)))
         if config.eval_every and done % config.eval_every == 0 and done < config.num_steps:
-            result = validate(predict, _eval_variables(state), samples, config.max_disp)
+            result = validate(forward, _eval_variables(state), samples)
             if writer:
                 writer.add_scalar("validation/epe", result["epe"], done)
                 writer.add_scalar("validation/d1", result["d1"], done)
-                _log_prediction(writer, predict, _eval_variables(state), samples[0], done)
+                _log_prediction(writer, forward, _eval_variables(state), samples[0], done)
     manager.wait_until_finished()
     manager.close()
     if stop < config.num_steps:
         return summary
-    after = validate(predict, _eval_variables(state), samples, config.max_disp)
+    after = validate(forward, _eval_variables(state), samples)
     summary.update(epe_after=after["epe"], d1_after=after["d1"], steps=config.num_steps)
     if writer:
         writer.add_scalar("validation/epe", after["epe"], config.num_steps)
@@ -440,9 +430,10 @@ def _stop_if_non_finite(state: TrainState, manager: ocp.CheckpointManager, workd
         )
 
 
-def _log_prediction(writer, predict, variables, sample, step: int) -> None:
-    pred = np.asarray(predict(variables, jnp.asarray(sample["left"][None], jnp.float32),
-                              jnp.asarray(sample["right"][None], jnp.float32))[0])
+def _log_prediction(writer, forward: Forward, variables, sample, step: int) -> None:
+    left, padding = pad_to_multiple(np.asarray(sample["left"])[None], forward.multiple)
+    right, _ = pad_to_multiple(np.asarray(sample["right"])[None], forward.multiple)
+    pred = unpad(forward(variables, left, right).disparity[0, 0], padding)
     scale = max(float(np.max(sample["disp"])), 1e-6)
     writer.add_image("validation/disparity", np.clip(pred / scale, 0, 1), step, dataformats="HW")
     writer.add_image("validation/ground_truth", np.clip(sample["disp"] / scale, 0, 1), step, dataformats="HW")

@@ -10,6 +10,8 @@ interpolation and zeros outside the row, which is what the official
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -68,3 +70,21 @@ def lookup_pyramid(pyramid: tuple[jax.Array, ...], x: jax.Array, radius: int) ->
     return jnp.concatenate(
         [lookup_row(level, x / 2**i, radius) for i, level in enumerate(pyramid)], axis=-1
     )
+
+
+class MatchPyramid(NamedTuple):
+    """The RAFT family's cost volume: the pyramid of :func:`correlation_pyramid`,
+    looked up at the match x-coordinate in the right image. The refinement state is
+    that coordinate, ``coords1 = coords0 - disparity`` (the official convention: the
+    displacement ``coords1 - coords0`` is the negative disparity)."""
+
+    levels: tuple[jax.Array, ...]
+    coords0: jax.Array  # (B, H, W) pixel x-coordinates
+
+    disparity_sign = -1.0  # disparity = sign * displacement
+
+    def lookup(self, coords1: jax.Array, radius: int) -> jax.Array:
+        return lookup_pyramid(self.levels, coords1, radius)
+
+    def displacement(self, coords1: jax.Array) -> jax.Array:
+        return coords1 - self.coords0

@@ -1,8 +1,9 @@
-"""Feature and context networks of Selective-RAFT (paper Sec. 3.1).
+"""Residual feature and context networks of the RAFT family (paper Sec. 3.1).
 
-Both are RAFT-Stereo's residual encoders: a 7x7 stem, three stages of two residual
-blocks (64, 96, 128 channels) and, for the context network, two more stages that give
-the 1/8 and 1/16 levels. Module names follow the official ``state_dict`` keys with
+Both are RAFT-Stereo's residual encoders (``BasicEncoder``, ``MultiBasicEncoder``): a
+7x7 stem, three stages of two residual blocks (64, 96, 128 channels) and, for the context
+network, two more stages that give the 1/8 and 1/16 levels. IGEV-Stereo's and
+Selective-IGEV's context networks are the same. Module names follow the official ``state_dict`` keys with
 list indices joined by '_' (``layer1.0.conv1`` -> ``layer1_0/conv1``).
 """
 
@@ -14,17 +15,23 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.layers import Dtype, conv, frozen_batch_norm, instance_norm
+from selective_jax.parts.layers import Dtype, conv, frozen_batch_norm, group_norm, instance_norm
 
-NORMS = ("instance", "batch", "none")
+# Group norm as the official: groups of 8 channels in residual blocks, 8 groups in the stem.
+CHANNELS_PER_GROUP = 8
+STEM_GROUPS = 8
 
 
-def _normalize(module: nn.Module, norm: str, name: str, x: jax.Array) -> jax.Array:
+def _normalize(module: nn.Module, norm: str, name: str, x: jax.Array, groups: int) -> jax.Array:
     if norm == "instance":
         return instance_norm(x)
     if norm == "batch":
         return frozen_batch_norm(dtype=module.dtype, name=name)(x)
-    return x
+    if norm == "group":
+        return group_norm(groups, dtype=module.dtype, name=name)(x)
+    if norm == "none":
+        return x
+    raise ValueError(f"unknown norm {norm!r}")
 
 
 class ResidualBlock(nn.Module):
@@ -38,13 +45,14 @@ class ResidualBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = conv(self.features, 3, self.stride, 1, dtype=self.dtype, name="conv1")(x)
-        y = nn.relu(_normalize(self, self.norm, "norm1", y))
-        y = conv(self.features, 3, 1, 1, dtype=self.dtype, name="conv2")(y)
-        y = nn.relu(_normalize(self, self.norm, "norm2", y))
+        groups = self.features // CHANNELS_PER_GROUP
+        y = conv(self.features, kernel_size=3, stride=self.stride, padding=1, dtype=self.dtype, name="conv1")(x)
+        y = nn.relu(_normalize(self, self.norm, "norm1", y, groups))
+        y = conv(self.features, kernel_size=3, padding=1, dtype=self.dtype, name="conv2")(y)
+        y = nn.relu(_normalize(self, self.norm, "norm2", y, groups))
         if self.stride != 1 or x.shape[-1] != self.features:
-            x = conv(self.features, 1, self.stride, 0, dtype=self.dtype, name="downsample_0")(x)
-            x = _normalize(self, self.norm, "norm3", x)
+            x = conv(self.features, kernel_size=1, stride=self.stride, padding=0, dtype=self.dtype, name="downsample_0")(x)
+            x = _normalize(self, self.norm, "norm3", x, groups)
         return nn.relu(x + y)
 
 
@@ -62,8 +70,8 @@ class _ResidualTrunk(nn.Module):
     def stem_and_stages(self, x: jax.Array) -> jax.Array:
         ds = self.n_downsample
         w1, w2, w3 = self.widths
-        x = conv(w1, 7, 1 + (ds > 2), 3, dtype=self.dtype, name="conv1")(x)
-        x = nn.relu(_normalize(self, self.norm, "norm1", x))
+        x = conv(w1, kernel_size=7, stride=1 + (ds > 2), padding=3, dtype=self.dtype, name="conv1")(x)
+        x = nn.relu(_normalize(self, self.norm, "norm1", x, STEM_GROUPS))
         x = self.stage(x, "layer1", w1, 1)
         x = self.stage(x, "layer2", w2, 1 + (ds > 1))
         return self.stage(x, "layer3", w3, 1 + (ds > 0))
@@ -85,7 +93,7 @@ class FeatureEncoder(_ResidualTrunk):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = self.stem_and_stages(x)
-        return conv(self.output_dim, 1, 1, 0, dtype=self.dtype, name="conv2")(x)
+        return conv(self.output_dim, kernel_size=1, padding=0, dtype=self.dtype, name="conv2")(x)
 
 
 class ContextEncoder(_ResidualTrunk):
@@ -104,8 +112,11 @@ class ContextEncoder(_ResidualTrunk):
     widths: Sequence[int] = (64, 96, 128)
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> list[list[jax.Array]]:
-        x = self.stem_and_stages(x)
+    def __call__(
+        self, x: jax.Array, context_batch: int | None = None
+    ) -> tuple[list[list[jax.Array]], jax.Array]:
+        trunk = self.stem_and_stages(x)
+        x = trunk if context_batch is None else trunk[:context_batch]
         # The official heads are named by the levels of RAFT-Stereo's n_downsample=3.
         levels = [self.heads(x, "outputs08", 0)]
         if self.num_levels >= 2:
@@ -114,7 +125,7 @@ class ContextEncoder(_ResidualTrunk):
         if self.num_levels >= 3:
             x = self.stage(x, "layer5", self.widths[-1], 2)
             levels.append(self.heads(x, "outputs32", 2))
-        return levels
+        return levels, trunk
 
     def heads(self, x: jax.Array, name: str, level: int) -> list[jax.Array]:
         outputs = []
@@ -122,7 +133,7 @@ class ContextEncoder(_ResidualTrunk):
             features = dims[len(dims) - 1 - level]
             if level < 2:
                 y = ResidualBlock(self.widths[-1], self.norm, 1, self.dtype, name=f"{name}_{k}_0")(x)
-                outputs.append(conv(features, 3, 1, 1, dtype=self.dtype, name=f"{name}_{k}_1")(y))
+                outputs.append(conv(features, kernel_size=3, padding=1, dtype=self.dtype, name=f"{name}_{k}_1")(y))
             else:
-                outputs.append(conv(features, 3, 1, 1, dtype=self.dtype, name=f"{name}_{k}")(x))
+                outputs.append(conv(features, kernel_size=3, padding=1, dtype=self.dtype, name=f"{name}_{k}")(x))
         return outputs

@@ -2,7 +2,7 @@
 
 The official code is PyTorch; these helpers reproduce the exact behaviour of the
 PyTorch layers it uses (explicit symmetric padding, InstanceNorm2d without affine
-parameters, BatchNorm2d in eval mode, ``avg_pool2d`` counting padded zeros,
+parameters, BatchNorm2d in eval mode, GroupNorm, ``avg_pool2d`` counting padded zeros,
 ``interpolate(mode='bilinear', align_corners=True)``) so that converted official
 weights give the official outputs.
 """
@@ -22,10 +22,10 @@ NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
 
 def conv(
     features: int,
+    *,
     kernel_size: int | Sequence[int] = 3,
     stride: int | Sequence[int] = 1,
     padding: int | Sequence[int] | None = None,
-    *,
     use_bias: bool = True,
     ndim: int = 2,
     dtype: Dtype = jnp.float32,
@@ -82,6 +82,19 @@ def frozen_batch_norm(*, dtype: Dtype = jnp.float32, name: str | None = None) ->
         epsilon=NORM_EPS,
         dtype=dtype,
         param_dtype=jnp.float32,
+        name=name,
+    )
+
+
+def group_norm(groups: int, *, dtype: Dtype = jnp.float32, name: str | None = None) -> nn.GroupNorm:
+    """``nn.GroupNorm(groups, C)`` (eps 1e-5, affine), statistics in float32 with the
+    two-pass variance, as PyTorch computes it."""
+    return nn.GroupNorm(
+        num_groups=groups,
+        epsilon=NORM_EPS,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        use_fast_variance=False,
         name=name,
     )
 

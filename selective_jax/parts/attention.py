@@ -19,7 +19,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.layers import Dtype, conv
+from selective_jax.parts.layers import Dtype, conv
 
 
 class ChannelAttentionEnhancement(nn.Module):
@@ -35,8 +35,8 @@ class ChannelAttentionEnhancement(nn.Module):
             raise ValueError(
                 f"CAE needs channels divisible by {self.reduction}, got {channels}"
             )
-        squeeze = conv(channels // self.reduction, 1, use_bias=False, dtype=self.dtype, name="fc_0")
-        expand = conv(channels, 1, use_bias=False, dtype=self.dtype, name="fc_2")
+        squeeze = conv(channels // self.reduction, kernel_size=1, use_bias=False, dtype=self.dtype, name="fc_0")
+        expand = conv(channels, kernel_size=1, use_bias=False, dtype=self.dtype, name="fc_2")
 
         def mlp(pooled):
             return expand(nn.relu(squeeze(pooled)))
@@ -58,5 +58,5 @@ class SpatialAttentionExtractor(nn.Module):
             [jnp.mean(context, axis=-1, keepdims=True), jnp.max(context, axis=-1, keepdims=True)],
             axis=-1,
         )
-        logits = conv(1, self.kernel_size, use_bias=False, dtype=self.dtype, name="samconv")(pooled)
+        logits = conv(1, kernel_size=self.kernel_size, use_bias=False, dtype=self.dtype, name="samconv")(pooled)
         return nn.sigmoid(logits)

@@ -29,8 +29,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.conv_blocks import BasicConv, Conv2x
-from selective_jax.layers import Dtype, conv, frozen_batch_norm
+from selective_jax.parts.conv_blocks import BasicConv, Conv2x
+from selective_jax.parts.layers import Dtype, conv, frozen_batch_norm
 
 STEM_CHANNELS = 32
 
@@ -86,7 +86,7 @@ class DepthwiseSeparable(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         y = depthwise_conv(x.shape[-1], self.stride, dtype=self.dtype, name="conv_dw")(x)
         y = relu6(frozen_batch_norm(dtype=self.dtype, name="bn1")(y))
-        y = conv(self.features, 1, padding=0, use_bias=False, dtype=self.dtype, name="conv_pw")(y)
+        y = conv(self.features, kernel_size=1, padding=0, use_bias=False, dtype=self.dtype, name="conv_pw")(y)
         y = frozen_batch_norm(dtype=self.dtype, name="bn2")(y)
         return x + y if self.stride == 1 and x.shape[-1] == self.features else y
 
@@ -102,11 +102,11 @@ class InvertedResidual(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         mid = x.shape[-1] * self.expansion
-        y = conv(mid, 1, padding=0, use_bias=False, dtype=self.dtype, name="conv_pw")(x)
+        y = conv(mid, kernel_size=1, padding=0, use_bias=False, dtype=self.dtype, name="conv_pw")(x)
         y = relu6(frozen_batch_norm(dtype=self.dtype, name="bn1")(y))
         y = depthwise_conv(mid, self.stride, dtype=self.dtype, name="conv_dw")(y)
         y = relu6(frozen_batch_norm(dtype=self.dtype, name="bn2")(y))
-        y = conv(self.features, 1, padding=0, use_bias=False, dtype=self.dtype, name="conv_pwl")(y)
+        y = conv(self.features, kernel_size=1, padding=0, use_bias=False, dtype=self.dtype, name="conv_pwl")(y)
         y = frozen_batch_norm(dtype=self.dtype, name="bn3")(y)
         return x + y if self.stride == 1 and x.shape[-1] == self.features else y
 
@@ -157,7 +157,7 @@ class FeatureNetwork(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> list[jax.Array]:
-        x = conv(STEM_CHANNELS, 3, 2, 1, use_bias=False, dtype=self.dtype, name="conv_stem")(x)
+        x = conv(STEM_CHANNELS, kernel_size=3, stride=2, padding=1, use_bias=False, dtype=self.dtype, name="conv_stem")(x)
         x = relu6(frozen_batch_norm(dtype=self.dtype, name="bn1")(x))
         scales = []
         for stages in FEATURE_GROUPS:
@@ -175,5 +175,5 @@ class FeatureNetwork(nn.Module):
         x16 = Conv2x(x16.shape[-1], "instance", self.dtype, name="deconv32_16")(x32, x16)
         x8 = Conv2x(x8.shape[-1], "instance", self.dtype, name="deconv16_8")(x16, x8)
         x4 = Conv2x(x4.shape[-1], "instance", self.dtype, name="deconv8_4")(x8, x4)
-        x4 = BasicConv(x4.shape[-1], 3, 1, 1, "instance", dtype=self.dtype, name="conv4")(x4)
+        x4 = BasicConv(x4.shape[-1], kernel_size=3, padding=1, norm="instance", dtype=self.dtype, name="conv4")(x4)
         return [x4, x8, x16, x32]

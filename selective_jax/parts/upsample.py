@@ -1,4 +1,5 @@
-"""Convex upsampling of a low-resolution disparity field (RAFT, used by Selective-RAFT).
+"""Learned upsampling of a low-resolution disparity: RAFT's convex upsampling and IGEV's
+superpixel (context) upsampling.
 
 Each full-resolution pixel is a convex combination (softmax weights predicted by the
 update block's mask head) of the 3x3 low-resolution neighbourhood of its parent
@@ -39,3 +40,23 @@ def convex_upsample(disp: jax.Array, mask: jax.Array, factor: int) -> jax.Array:
     taps = neighbourhood_3x3(factor * disp.astype(dtype))
     up = jnp.sum(weights * taps[..., None, None], axis=3)  # (B, h, w, factor, factor)
     return up.transpose(0, 1, 3, 2, 4).reshape(batch, height * factor, width * factor)
+
+
+def context_upsample(disp: jax.Array, weights: jax.Array, factor: int) -> jax.Array:
+    """IGEV's ``context_upsample`` of a low-resolution disparity, scaled by ``factor``.
+
+    disp (B, h, w), weights (B, factor*h, factor*w, 9) (softmax over the last axis) ->
+    (B, factor*h, factor*w): each pixel is the weighted sum of the zero-padded 3x3
+    neighbourhood (``F.unfold`` order) of its parent pixel (nearest upsampling of the
+    unfolded taps).
+    """
+    batch, height, width = disp.shape
+    if weights.shape != (batch, factor * height, factor * width, 9):
+        raise ValueError(
+            f"upsampling weights have shape {weights.shape}, expected "
+            f"{(batch, factor * height, factor * width, 9)}"
+        )
+    taps = neighbourhood_3x3(factor * disp)  # (B, h, w, 9)
+    weights = weights.reshape(batch, height, factor, width, factor, 9)
+    up = jnp.sum(weights * taps[:, :, None, :, None, :], axis=-1)
+    return up.reshape(batch, factor * height, factor * width)

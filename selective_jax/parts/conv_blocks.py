@@ -22,7 +22,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.layers import NORM_EPS, Dtype, conv, frozen_batch_norm, instance_norm, resize_nearest
+from selective_jax.parts.layers import NORM_EPS, Dtype, conv, frozen_batch_norm, instance_norm, resize_nearest
 
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU()'s default negative slope
 BN_MOMENTUM = 0.1  # PyTorch's: running = (1 - momentum) * running + momentum * batch
@@ -104,10 +104,10 @@ class ConvTranspose(nn.Module):
 
 def conv_transpose(
     features: int,
+    *,
     kernel_size: int = 4,
     stride: int = 2,
     padding: int = 1,
-    *,
     use_bias: bool = True,
     ndim: int = 2,
     dtype: Dtype = jnp.float32,
@@ -217,7 +217,7 @@ class BasicConv(nn.Module):
             raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
         make = conv_transpose if self.deconv else conv
         x = make(
-            self.features, self.kernel_size, self.stride, self.padding,
+            self.features, kernel_size=self.kernel_size, stride=self.stride, padding=self.padding,
             use_bias=False, ndim=self.ndim, dtype=self.dtype, name="conv",
         )(x)
         if self.norm == "instance":
@@ -247,11 +247,13 @@ class Conv2x(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, skip: jax.Array) -> jax.Array:
-        x = BasicConv(self.features, 4, 2, 1, self.norm, deconv=True, dtype=self.dtype, name="conv1")(x)
+        x = BasicConv(
+            self.features, kernel_size=4, stride=2, padding=1, norm=self.norm, deconv=True, dtype=self.dtype, name="conv1"
+        )(x)
         if x.shape[1:3] != skip.shape[1:3]:
             x = resize_nearest(x, skip.shape[1:3])
         x = jnp.concatenate([x, skip], axis=-1)
-        return BasicConv(2 * self.features, 3, 1, 1, self.norm, dtype=self.dtype, name="conv2")(x)
+        return BasicConv(2 * self.features, kernel_size=3, padding=1, norm=self.norm, dtype=self.dtype, name="conv2")(x)
 
 
 class FeatureAttention(nn.Module):
@@ -268,7 +270,7 @@ class FeatureAttention(nn.Module):
     @nn.compact
     def __call__(self, cost: jax.Array, features: jax.Array) -> jax.Array:
         gate = BasicConv(
-            features.shape[-1] // 2, 1, 1, 0, "batch", dtype=self.dtype, name="feat_att_0"
+            features.shape[-1] // 2, kernel_size=1, padding=0, norm="batch", dtype=self.dtype, name="feat_att_0"
         )(features)
-        gate = conv(self.cost_channels, 1, padding=0, dtype=self.dtype, name="feat_att_1")(gate)
+        gate = conv(self.cost_channels, kernel_size=1, padding=0, dtype=self.dtype, name="feat_att_1")(gate)
         return nn.sigmoid(gate)[:, None] * cost

@@ -22,14 +22,24 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from selective_jax.correlation import lookup_row, pool_last_axis
+from selective_jax.parts.correlation import lookup_row, pool_last_axis
 
 
 class CombinedGeometryVolume(NamedTuple):
-    """geometry[i]: (B, H, W, C, D / 2**i); correlation[i]: (B, H, W, W / 2**i)."""
+    """geometry[i]: (B, H, W, C, D / 2**i); correlation[i]: (B, H, W, W / 2**i).
+
+    The IGEV family's cost volume; the refinement state is the (positive) disparity."""
 
     geometry: tuple[jax.Array, ...]
     correlation: tuple[jax.Array, ...]
+
+    disparity_sign = 1.0  # disparity = sign * displacement
+
+    def lookup(self, disp: jax.Array, radius: int) -> jax.Array:
+        return lookup_geometry(self, disp, radius)
+
+    def displacement(self, disp: jax.Array) -> jax.Array:
+        return disp
 
 
 def all_pairs_correlation(left: jax.Array, right: jax.Array) -> jax.Array:

@@ -1,0 +1,269 @@
+"""What the project knows about each official PyTorch code base: its argument names,
+its ``state_dict`` names, and how its outputs line up with the port's.
+
+This is the edge between the two layouts: the checkpoint converter reads the key tables
+(:class:`CheckpointKeys`), the parity harness the adapters (:class:`ParityAdapter`), and
+nothing else in the project sees PyTorch's names, layout (NCHW) or sign convention.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import re
+from typing import Any, Callable, Mapping
+
+import jax
+import numpy as np
+
+from selective_jax.errors import ConfigError
+from selective_jax.training.loss import sequence_loss
+
+# The official train_stereo.py arguments each code base's model reads (others are accepted
+# by the scripts and unused by the models).
+SELECTIVE_RAFT_ARGS = ("hidden_dim", "n_downsample", "n_gru_layers", "corr_levels", "corr_radius")
+RAFT_STEREO_ARGS = (
+    "hidden_dims", "n_downsample", "n_gru_layers", "corr_levels", "corr_radius",
+    "context_norm", "shared_backbone", "slow_fast_gru", "corr_implementation",
+)
+IGEV_ARGS = ("hidden_dims", "n_downsample", "n_gru_layers", "corr_levels", "corr_radius", "max_disp")
+# RAFT-Stereo's correlation implementations: all compute the same lookup ("alt" on the fly,
+# "*_cuda" as CUDA kernels), so each maps onto the port's one implementation.
+CORR_IMPLEMENTATIONS = ("reg", "alt", "reg_cuda", "alt_cuda")
+
+
+def config_fields(arch: Mapping[str, Any], names: tuple[str, ...], family: str) -> dict[str, Any]:
+    """Config fields from the official ``train_stereo.py`` arguments ``names`` in ``arch``."""
+    fields = {name: arch[name] for name in names if name in arch}
+    implementation = fields.pop("corr_implementation", "reg")
+    if implementation not in CORR_IMPLEMENTATIONS:
+        raise ConfigError(f"corr_implementation must be one of {', '.join(CORR_IMPLEMENTATIONS)}, got {implementation!r}")
+    if family == "raft" and "hidden_dims" in fields:
+        dims = [int(d) for d in fields.pop("hidden_dims")]
+        if len(set(dims)) != 1:
+            raise ConfigError(
+                f"hidden_dims must be three equal numbers (the official context convolutions pair "
+                f"the finest context with the coarsest width), got {dims}"
+            )
+        fields["hidden_dim"] = dims[0]
+    if arch.get("mixed_precision"):
+        fields["dtype"] = arch.get("precision_dtype", "bfloat16")
+    return fields
+
+
+# ------------------------------------------------------------------------ state_dict names
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointKeys:
+    """How one code base's ``state_dict`` keys map onto the port's variables.
+
+    Attributes:
+      module_prefixes: official top-level module name -> Flax path prefix, where
+        they differ (the update block lives inside the scanned refinement step).
+      key_renames: (regex, replacement) applied in order to official keys before
+        mapping: keys that alias another tensor (``downsample.1`` is ``norm3``), and
+        modules the port names differently.
+      transposed_convs: regexes of official module paths that are transposed convs.
+      unused_prefixes: config -> official key prefixes the official forward never uses
+        (their tensors exist in checkpoints but not in the Flax model).
+    """
+
+    module_prefixes: Mapping[str, tuple[str, ...]] = dataclasses.field(
+        default_factory=lambda: {"update_block": ("refinement", "update_block")}
+    )
+    key_renames: tuple[tuple[str, str], ...] = ((r"\.downsample\.1\.", ".norm3."),)
+    transposed_convs: tuple[str, ...] = ()
+    unused_prefixes: Callable[[Any], tuple[str, ...]] = lambda config: ()
+
+    def is_transposed_conv(self, module_path: str) -> bool:
+        return any(re.fullmatch(pattern, module_path) for pattern in self.transposed_convs)
+
+
+def _selective_raft_unused(config) -> tuple[str, ...]:
+    # With one GRU level the official block never calls gru04.
+    return ("update_block.gru04.",) if config.n_gru_layers == 1 else ()
+
+
+def _raft_stereo_unused(config) -> tuple[str, ...]:
+    # The official model always builds three context levels and three GRUs.
+    unused = []
+    if config.n_gru_layers < 3:
+        unused += ["cnet.layer5.", "cnet.outputs32.", "update_block.gru32."]
+    if config.n_gru_layers < 2:
+        unused += ["cnet.layer4.", "cnet.outputs16.", "update_block.gru16."]
+    return tuple(unused)
+
+
+def _igev_unused(config, *, builds_every_gru: bool) -> tuple[str, ...]:
+    # The hourglass's last transposed conv builds a BatchNorm3d it never applies; the
+    # context network always builds all three levels but computes n_gru_layers; IGEV-Stereo
+    # builds all three GRUs, Selective-IGEV those it runs (but gru04 with one level).
+    unused = ["cost_agg.conv1_up.bn."]
+    if config.n_gru_layers < 3:
+        unused += ["cnet.layer5.", "cnet.outputs16."] + (["update_block.gru16."] if builds_every_gru else [])
+    if config.n_gru_layers < 2:
+        unused += ["cnet.layer4.", "cnet.outputs08."]
+        unused += ["update_block.gru08."] if builds_every_gru else ["update_block.gru04."]
+    return tuple(unused)
+
+
+SELECTIVE_RAFT_KEYS = CheckpointKeys(unused_prefixes=_selective_raft_unused)
+
+RAFT_STEREO_KEYS = CheckpointKeys(
+    key_renames=(
+        (r"\.downsample\.1\.", ".norm3."),
+        # RAFT-Stereo names its GRUs after a 1/8 base (gru08 runs at 1/4 with n_downsample
+        # 2) and its head after optical flow; applied in order, each name moves once.
+        (r"^update_block\.gru08\.", "update_block.gru04."),
+        (r"^update_block\.gru16\.", "update_block.gru08."),
+        (r"^update_block\.gru32\.", "update_block.gru16."),
+        (r"^update_block\.flow_head\.", "update_block.disp_head."),
+    ),
+    unused_prefixes=_raft_stereo_unused,
+)
+
+_IGEV_RENAMES = (
+    (r"\.downsample\.1\.", ".norm3."),
+    # The shared context encoder names its heads by RAFT-Stereo's levels, one step
+    # coarser than IGEV's (applied in this order, each name moves once).
+    (r"^cnet\.outputs16\.", "cnet.outputs32."),
+    (r"^cnet\.outputs08\.", "cnet.outputs16."),
+    (r"^cnet\.outputs04\.", "cnet.outputs08."),
+    # IGEV's motion encoder calls its disparity convs convd*, RAFT's convf*.
+    (r"^update_block\.encoder\.convd", "update_block.encoder.convf"),
+)
+_IGEV_TRANSPOSED = (
+    r"feature\.deconv(32_16|16_8|8_4)\.conv1\.conv",
+    r"spx_2(_gru)?\.conv1\.conv",
+    r"spx(_gru)?\.0",
+    r"cost_agg\.conv[123]_up\.conv",
+)
+SELECTIVE_IGEV_KEYS = CheckpointKeys(
+    key_renames=_IGEV_RENAMES,
+    transposed_convs=_IGEV_TRANSPOSED,
+    unused_prefixes=functools.partial(_igev_unused, builds_every_gru=False),
+)
+IGEV_STEREO_KEYS = CheckpointKeys(
+    key_renames=_IGEV_RENAMES,
+    transposed_convs=_IGEV_TRANSPOSED,
+    unused_prefixes=functools.partial(_igev_unused, builds_every_gru=True),
+)
+
+
+# --------------------------------------------------------------------------- parity adapters
+
+
+def nchw(x: jax.Array) -> np.ndarray:
+    """NHWC (or NDHWC) -> PyTorch's channel-first layout."""
+    return np.moveaxis(np.asarray(x), -1, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class ParityAdapter:
+    """How one family's outputs line up with a fixture's arrays.
+
+    ``forward``: (model, variables, image1, image2, iters) -> {fixture name: array in
+    the official layout and sign}. ``train_loss``: (model, params, other variables,
+    batch, iters, max_disp) -> scalar loss of the official training step.
+    """
+
+    forward: Callable[..., dict[str, np.ndarray]]
+    train_loss: Callable[..., jax.Array]
+
+
+# Per-level intermediates of parts.context: each becomes <name><level> in a fixture.
+_LEVEL_ARRAYS = ("net", "inp", "att", "cz", "cr", "cq")
+
+
+def _level_arrays(inter: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    return {
+        f"{name}{level}": nchw(value)
+        for name in _LEVEL_ARRAYS if name in inter
+        for level, value in enumerate(inter[name][0])
+    }
+
+
+def _jit_forward(fn: Callable) -> Callable:
+    """``jax.jit`` for a parity forward (op-by-op dispatch is slow).
+
+    On CPU it compiles with XLA's Eigen convolutions instead of its default YNNPACK
+    kernels, whose float32 accumulation is less accurate (a 3x3, 128-channel conv of
+    values ~50: max error 1.6e-4 against 2.5e-4; PyTorch's CPU kernels 0.7e-4). The
+    fixture's 2e-4 tolerance on the tanh hidden states, whose pre-activations reach
+    ~400, needs it (RAFT-Stereo's 1/16 hidden state: 1.5e-4 this way, 1.9e-4 op by op).
+    This chooses arithmetic only: ``--float64`` is the exactness check.
+    """
+    options = {"xla_cpu_experimental_ynn_fusion_type": ""} if jax.default_backend() == "cpu" else None
+    return jax.jit(fn, compiler_options=options)
+
+
+def _raft_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:
+    apply = _jit_forward(functools.partial(model.apply, iters=iters, test_mode=False, mutable=["intermediates"]))
+    out, state = apply(variables, image1, image2)
+    inter = state["intermediates"]
+    step = inter["refinement"]
+    return {
+        # The official RAFTs predict negative disparity.
+        "disp_up": -np.asarray(out["disp_preds"])[:, 0],
+        "delta_disp": -np.asarray(step["delta_disp"][0])[:, 0],
+        "lookup0": nchw(step["lookup"][0][0]),
+        "lookup_last": nchw(step["lookup"][0][-1]),
+        "mask_last": nchw(step["mask"][0][-1]),
+        "fmap1": nchw(inter["fmap1"][0]),
+        "fmap2": nchw(inter["fmap2"][0]),
+        **_level_arrays(inter),
+    }
+
+
+def _raft_train_loss(model, params, others, batch, iters, max_disp):
+    out = model.apply(
+        {"params": params, **others}, batch["image1"], batch["image2"], iters=iters, train=True
+    )
+    # The official RAFTs train on -disp_gt; the absolute errors and the mask are the same.
+    return sequence_loss(out["disp_preds"], batch["disp"], batch["valid"], max_disp=max_disp)[0]
+
+
+def _igev_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:
+    apply = _jit_forward(functools.partial(model.apply, iters=iters, test_mode=False, mutable=["intermediates"]))
+    out, state = apply(variables, image1, image2)
+    inter = state["intermediates"]
+    step = inter["refinement"]
+    arrays = {
+        "init_disp_up": np.asarray(out["init_disp"])[:, None],
+        "disp_up": np.asarray(out["disp_preds"])[:, 0],
+        "delta_disp": np.asarray(step["delta_disp"][0])[:, 0],
+        "lookup0": nchw(step["lookup"][0][0]),
+        "lookup_last": nchw(step["lookup"][0][-1]),
+        "mask_last": nchw(step["mask"][0][-1]),
+        **_level_arrays(inter),
+    }
+    for name in ("stem_2x", "match_left", "match_right", "gwc_volume", "geo_volume"):
+        arrays[name] = nchw(inter[name][0])
+    for level, value in enumerate(inter["feature_left"][0]):
+        arrays[f"feature_left{level}"] = nchw(value)
+    return arrays
+
+
+def _igev_train_loss(model, params, others, batch, iters, max_disp):
+    def loss(params, others, batch):
+        # Training mode updates the 3D batch norms' running averages; the loss ignores them.
+        out, _ = model.apply(
+            {"params": params, **others}, batch["image1"], batch["image2"], iters=iters,
+            train=True, mutable=["batch_stats"],
+        )
+        return sequence_loss(
+            out["disp_preds"], batch["disp"], batch["valid"], init_disp=out["init_disp"], max_disp=max_disp,
+        )[0]
+
+    # Forward and loss compiled as one program, the batch and the running statistics
+    # as constants. The float32 gradient of the feature network's 1/32 transposed conv
+    # is fragile on XLA:CPU: on a fixture with n_gru_layers=2, corr_levels=3 and
+    # corr_radius=3 it lands 1.1x the official code's own float32-float64 distance
+    # this way, 11x with the loss dispatched op by op or the batch passed as jit
+    # arguments (the float64 port matches the official float64 gradient either way).
+    return jax.jit(lambda params: loss(params, others, batch))(params)
+
+
+RAFT_PARITY = ParityAdapter(_raft_forward, _raft_train_loss)
+IGEV_PARITY = ParityAdapter(_igev_forward, _igev_train_loss)

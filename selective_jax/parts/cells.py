@@ -1,0 +1,128 @@
+"""Recurrent cells and the Selective Recurrent Unit (paper Sec. 3.4, Eqs. 4-5).
+
+* :class:`ConvGRU`: the convolutional GRU (Eq. 4) with one kernel for its three gates
+  and, optionally, per-gate context biases added to the z, r and q pre-activations
+  (RAFT-Stereo's ``cz``, ``cr``, ``cq``).
+* :class:`SeparableConvGRU`: a (1, k) GRU update followed by a (k, 1) one on the same
+  input (the official ``SepConvGRU`` / ``RaftSepConvGRU``).
+* :class:`SelectiveRecurrentUnit`: two cells on the same input, a small-kernel branch
+  (high-frequency detail: edges, thin objects) and a large-kernel one (smooth regions),
+  fused (Eq. 5 and the paper's ablations, Tab. 1):
+
+      attention  h = A * h_small + (1 - A) * h_large
+      contrary   h = (1 - A) * h_small + A * h_large
+      sum        h = h_small + h_large
+
+:func:`recurrent_unit` builds a level's unit from a family config.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from selective_jax.parts.layers import Dtype, conv
+
+BASELINE_KERNEL_SIZE = 3  # RAFT-Stereo's and IGEV-Stereo's ConvGRU
+
+
+def _gru_update(
+    h: jax.Array,
+    x: jax.Array,
+    kernel_size: Sequence[int],
+    suffix: str,
+    dtype: Dtype,
+    gate_biases: Sequence[jax.Array] | None = None,
+) -> jax.Array:
+    """One GRU update whose gate convs ``convz<suffix>``, ``convr<suffix>``, ``convq<suffix>``
+    are built in the calling module."""
+
+    def gate(name):
+        return conv(h.shape[-1], kernel_size=tuple(kernel_size), dtype=dtype, name=f"{name}{suffix}")
+
+    def biased(pre_activation, index):
+        return pre_activation if gate_biases is None else pre_activation + gate_biases[index]
+
+    hx = jnp.concatenate([h, x], axis=-1)
+    z = nn.sigmoid(biased(gate("convz")(hx), 0))
+    r = nn.sigmoid(biased(gate("convr")(hx), 1))
+    q = jnp.tanh(biased(gate("convq")(jnp.concatenate([r * h, x], axis=-1)), 2))
+    return (1 - z) * h + z * q
+
+
+class ConvGRU(nn.Module):
+    """A convolutional GRU (Eq. 4); all three gates share one k x k kernel.
+
+    ``gate_biases``: (cz, cr, cq), each like ``h``, added to the gates' pre-activations.
+    """
+
+    kernel_size: int = 3
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, h: jax.Array, x: jax.Array, gate_biases: Sequence[jax.Array] | None = None) -> jax.Array:
+        return _gru_update(h, x, (self.kernel_size,) * 2, "", self.dtype, gate_biases)
+
+
+class SeparableConvGRU(nn.Module):
+    """A (1, k) GRU update, then a (k, 1) one (official ``RaftSepConvGRU``; gates
+    ``convz1``.. and ``convz2``..)."""
+
+    kernel_size: int = 5
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, h: jax.Array, x: jax.Array, gate_biases: Sequence[jax.Array] | None = None) -> jax.Array:
+        if gate_biases is not None:
+            raise ValueError("the separable ConvGRU takes its context in the input, not as gate biases")
+        h = _gru_update(h, x, (1, self.kernel_size), "1", self.dtype)
+        return _gru_update(h, x, (self.kernel_size, 1), "2", self.dtype)
+
+
+def make_cell(kind: str, kernel_size: int, dtype: Dtype, name: str) -> nn.Module:
+    """A ``"conv"`` (:class:`ConvGRU`) or ``"separable"`` (:class:`SeparableConvGRU`) cell."""
+    cell = {"conv": ConvGRU, "separable": SeparableConvGRU}[kind]
+    return cell(kernel_size, dtype, name=name)
+
+
+def fuse(fusion: str, small: jax.Array, large: jax.Array, attention: jax.Array | None) -> jax.Array:
+    """Combine an SRU's two branches (module docstring); ``attention`` (B, H, W, 1) in (0, 1)."""
+    if fusion == "sum":
+        return small + large
+    if attention is None:
+        raise ValueError(f"fusion {fusion!r} needs the CSA attention map")
+    if fusion == "attention":
+        return small * attention + large * (1 - attention)
+    if fusion == "contrary":
+        return small * (1 - attention) + large * attention
+    raise ValueError(f"unknown fusion {fusion!r}")
+
+
+class SelectiveRecurrentUnit(nn.Module):
+    """The SRU (Eq. 5): two cells (``small_gru``, ``large_gru``) on one input, fused."""
+
+    small_cell: str = "conv"
+    small_kernel_size: int = 1
+    large_cell: str = "conv"
+    large_kernel_size: int = 3
+    fusion: str = "attention"
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, h: jax.Array, x: jax.Array, attention: jax.Array | None = None) -> jax.Array:
+        small = make_cell(self.small_cell, self.small_kernel_size, self.dtype, "small_gru")(h, x)
+        large = make_cell(self.large_cell, self.large_kernel_size, self.dtype, "large_gru")(h, x)
+        return fuse(self.fusion, small, large, attention)
+
+
+def recurrent_unit(config, dtype: Dtype, name: str) -> nn.Module:
+    """A level's unit by the config's ``recurrent_unit``: an SRU or the baselines' ConvGRU."""
+    if config.recurrent_unit == "gru":
+        return ConvGRU(BASELINE_KERNEL_SIZE, dtype, name=name)
+    return SelectiveRecurrentUnit(
+        config.small_cell, config.small_kernel_size, config.large_cell, config.large_kernel_size,
+        config.fusion, dtype, name=name,
+    )

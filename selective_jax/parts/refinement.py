@@ -1,0 +1,102 @@
+"""The refinement loop every network shares, and the checks at a model's boundary.
+
+An iteration looks the cost volume up at the current state, updates the hidden states
+with the multi-level update block and adds the residual to the state (paper Sec. 3.4).
+The volume decides what the state is (:class:`~selective_jax.parts.correlation.MatchPyramid`:
+the match coordinate, RAFT; :class:`~selective_jax.parts.geometry.CombinedGeometryVolume`:
+the disparity, IGEV): it provides ``lookup(state, radius)``, ``displacement(state)`` (what
+the motion encoder sees) and ``disparity_sign``. The iterations are an ``nn.scan`` with
+shared parameters; the state is cut from the gradient at the start of each one, as the
+official ``coords1.detach()`` / ``disp.detach()``.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from selective_jax.parts.context import RecurrentContext
+from selective_jax.parts.layers import Dtype
+from selective_jax.parts.update import MultiLevelUpdateBlock, UpdateBlockSpec
+
+
+class RefinementStep(nn.Module):
+    """One iteration. The carry is (hidden states, state, mask); per iteration it emits
+    (state, mask) for the upsampling, which runs after the scan on all iterations at
+    once (it does not feed back into the loop), or nothing in test mode.
+
+    Intermediates per iteration: ``lookup`` (the looked-up cost), ``delta_disp`` (the
+    residual as a positive disparity) and ``mask``.
+    """
+
+    block: UpdateBlockSpec
+    radius: int
+    test_mode: bool = False
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, carry, context: RecurrentContext, volume):
+        net, state, _ = carry
+        state = jax.lax.stop_gradient(state)
+        cost = volume.lookup(state, self.radius)
+        displacement = volume.displacement(state)[..., None]
+        net, mask, delta = MultiLevelUpdateBlock(self.block, self.dtype, name="update_block")(
+            net, context, cost.astype(self.dtype), displacement.astype(self.dtype)
+        )
+        delta = delta[..., 0].astype(state.dtype)
+        state = state + delta
+        self.sow("intermediates", "lookup", cost)
+        self.sow("intermediates", "delta_disp", volume.disparity_sign * delta)
+        self.sow("intermediates", "mask", mask)
+        return (net, state, mask), None if self.test_mode else (state, mask)
+
+
+def refinement_scan(config, iters: int) -> type[nn.Module]:
+    """:class:`RefinementStep` iterated ``iters`` times with nn.scan: shared parameters,
+    per-iteration intermediates, the context and the volume broadcast; ``config.remat``
+    and ``config.unroll_iterations`` choose rematerialisation and unrolling."""
+    step = RefinementStep
+    if config.remat:
+        # Inside a rolled scan XLA cannot merge the recomputation with the forward
+        # pass; unrolled it can, which would silently undo the remat.
+        step = nn.remat(step, prevent_cse=config.unroll_iterations)
+    return nn.scan(
+        step,
+        variable_broadcast="params",
+        variable_axes={"intermediates": 0},
+        split_rngs={"params": False},
+        in_axes=(nn.broadcast, nn.broadcast),
+        length=iters,
+        unroll=iters if config.unroll_iterations else 1,
+    )
+
+
+def check_stereo_pair(image1: jax.Array, image2: jax.Array, multiple: int) -> None:
+    """Shape checks at the model boundary, with messages that say what to do."""
+    if image1.ndim != 4 or image1.shape[-1] != 3:
+        raise ValueError(
+            f"expected NHWC RGB images of shape (batch, height, width, 3), got {image1.shape}"
+        )
+    if image1.shape != image2.shape:
+        raise ValueError(
+            f"left and right images differ in shape: {image1.shape} vs {image2.shape}"
+        )
+    height, width = image1.shape[1:3]
+    if height % multiple or width % multiple:
+        raise ValueError(
+            f"image size {height}x{width} is not divisible by {multiple}: pad it first "
+            f"(selective_jax.inference pads by edge replication and crops back)"
+        )
+
+
+def prepare_stereo_pair(
+    image1: jax.Array, image2: jax.Array, multiple: int, iters: int, dtype
+) -> tuple[jax.Array, jax.Array]:
+    """Check a pair at the model boundary and scale it from [0, 255] to [-1, 1]
+    (the official ``2 * (image / 255) - 1``), computed in at least float32."""
+    check_stereo_pair(image1, image2, multiple)
+    if iters < 1:
+        raise ValueError(f"iters must be at least 1, got {iters}")
+    real = jnp.promote_types(dtype, jnp.float32)
+    return tuple((2 * (image.astype(real) / 255.0) - 1.0).astype(dtype) for image in (image1, image2))
