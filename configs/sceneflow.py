@@ -3,7 +3,8 @@
     python train.py --config configs/sceneflow.py:selective_igev --workdir runs/sceneflow \
         --config.data.roots.sceneflow=/data/SceneFlow
 
-Crops 320x736 for Selective-IGEV and 320x720 for Selective-RAFT (``:selective_raft``),
+Any registered model (``:MODEL``; ``python -m selective_jax.models``): crops 320x736 for the
+IGEV family and 320x720 for the RAFT family (``:selective_raft``, ``:raft_stereo``),
 lr 2e-4 one-cycle, AdamW (weight decay 1e-5), gradients clipped to norm 1. Validation:
 FlyingThings3D TEST (finalpass). The paper trains on RTX 3090 GPUs (the official
 code uses 4 with DataParallel; the paper gives no time). It reports Scene Flow test

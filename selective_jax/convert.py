@@ -327,7 +327,7 @@ def load_checkpoint(
         raise CheckpointError(f"{path} is not a selective-jax checkpoint (no {CHECKPOINT_FORMAT} header)")
     spec = get_model_spec(payload["model"])
     if model is not None and model != spec.name:
-        raise CheckpointError(f"{path} holds a {spec.name} checkpoint, not {model}")
+        raise CheckpointError(f"{path} holds a {spec.name} checkpoint, not {model}: pass --model {spec.name} or leave it out")
     try:
         stored = spec.config_cls(**json.loads(payload["config"]))
     except (TypeError, json.JSONDecodeError) as error:

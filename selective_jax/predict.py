@@ -175,7 +175,10 @@ def load_predictor(
     except PredictError:
         raise
     except UserError as error:
-        raise PredictError(f"--checkpoint {checkpoint}: {error}") from None
+        message = str(error)
+        # Most checkpoint messages start with the path already.
+        raise PredictError(f"--checkpoint {message}" if message.startswith(str(checkpoint))
+                           else f"--checkpoint {checkpoint}: {message}") from None
 
 
 # ---------------------------------------------------------------------------- inputs
@@ -326,7 +329,7 @@ def pairs_from_files(
         gts = expand_paths(gt, "--gt")
         if len(gts) != len(lefts):
             raise _unpaired("--left", lefts, "--gt", gts)
-    return [StereoPair(n, l, r, g) for n, l, r, g in zip(_output_names(lefts), lefts, rights, gts)]
+    return [StereoPair(*paths) for paths in zip(_output_names(lefts), lefts, rights, gts)]
 
 
 def example_pairs(name: str) -> list[StereoPair]:

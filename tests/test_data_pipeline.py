@@ -9,9 +9,9 @@ import orbax.checkpoint as ocp
 import pytest
 
 from selective_jax.data import DatasetError, frame_io
+from selective_jax.data.pipeline import make_train_iterator
 from selective_jax.data.readers import build_dataset
 from selective_jax.data.synthetic import SyntheticStereo
-from selective_jax.data.pipeline import make_train_iterator
 
 SOURCE = SyntheticStereo(12, 72, 120, seed=3, max_disp=16.0)
 CROP = (48, 96)
@@ -121,7 +121,7 @@ def test_auto_uses_each_samples_augmentor():
                 return 4
 
             def __getitem__(self, i):
-                return flagged[i]
+                return flagged[i]  # noqa: B023 (used within the iteration that defines it)
 
         auto = next(_iterator(Flagged(), augment="auto"))
         explicit = next(_iterator(Flagged(), augment="sparse" if sparse else "dense"))

@@ -20,7 +20,6 @@ from flax import traverse_util
 from selective_jax import evaluation
 from selective_jax.convert import save_checkpoint
 from selective_jax.data import frame_io
-from selective_jax.inference import Forward
 from selective_jax.evaluation import (
     aggregate,
     canny_edges,
@@ -30,6 +29,7 @@ from selective_jax.evaluation import (
     pair_stats,
     sceneflow_protocol,
 )
+from selective_jax.inference import Forward
 from selective_jax.models.registry import get_model_spec
 
 REPO = Path(__file__).resolve().parent.parent

@@ -13,12 +13,12 @@ import pytest
 from flax import traverse_util
 
 from selective_jax import parity
+from selective_jax.convert import CheckpointError, convert_state_dict, load_backbone, to_flax_layout
 from selective_jax.errors import ConfigError
 from selective_jax.models.config import IGEVConfig
-from selective_jax.parts.conv_blocks import BatchNorm3d, ConvTranspose
-from selective_jax.convert import CheckpointError, convert_state_dict, load_backbone, to_flax_layout
 from selective_jax.models.igev import IGEVStereo
 from selective_jax.models.registry import get_model_spec
+from selective_jax.parts.conv_blocks import BatchNorm3d, ConvTranspose
 from selective_jax.parts.mobilenet import FEATURE_GROUPS
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_igev.json"

@@ -5,6 +5,7 @@ the baselines' official options, and telling a checkpoint's model from its keys.
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import jax
@@ -14,7 +15,7 @@ import pytest
 import torch
 from flax import traverse_util
 
-from selective_jax import convert, parity
+from selective_jax import convert, evaluation, parity, predict
 from selective_jax.errors import CheckpointError, ConfigError
 from selective_jax.models import official
 from selective_jax.models.__main__ import format_table
@@ -23,6 +24,8 @@ from selective_jax.parts.cells import ConvGRU, SelectiveRecurrentUnit
 from selective_jax.parts.context import RecurrentContext
 from selective_jax.parts.layers import group_norm
 from selective_jax.parts.update import MultiLevelUpdateBlock, UpdateBlockSpec
+from selective_jax.training import trainer
+from tests.test_eval import random_variables, sceneflow_tree
 
 FIXTURES = Path(__file__).parent / "fixtures"
 INPUTS = ("image1", "image2", "disp_gt", "valid_gt")
@@ -299,3 +302,51 @@ def test_official_options_load_a_checkpoint_of_that_shape(official_states):
     variables = convert.convert_state_dict(state, spec, config)
     assert set(traverse_util.flatten_dict(variables)) == set(expected)
     assert official.RAFT_STEREO_KEYS.unused_prefixes(config) == ("cnet.layer5.", "cnet.outputs32.", "update_block.gru32.")
+
+
+# ------------------------------------------------------------- ablations end to end
+
+ABLATIONS = ("selective_raft_sum", "selective_raft_contrary", "selective_raft_k1_sep5", "selective_raft_k3_sep5")
+TINY_ABLATION = dict(hidden_dim=16, n_gru_layers=2, corr_levels=2, corr_radius=2, encoder_dims=(16, 16, 16),
+                     feature_dim=16, unroll_iterations=True)
+
+
+@pytest.mark.parametrize("name", ABLATIONS)
+def test_ablation_trains_a_step_evaluates_and_predicts(name, tmp_path, capsys):
+    spec = get_model_spec(name)
+    config = spec.config(**TINY_ABLATION)
+    schedule = trainer.onecycle_schedule(1e-3, 200)
+    steps = trainer.Trainer(spec, config, 1, schedule)
+    variables = random_variables(config)  # drawn on the host: compiling the init costs more than the step
+    before = traverse_util.flatten_dict(variables["params"])
+    state = steps.replicate(trainer.create_train_state(steps.model, variables, trainer.make_optimizer(schedule)))
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 256, (2, 32, 64, 3)).astype(np.uint8)
+    batch = {"left": left, "right": np.roll(left, -2, axis=2), "disp": np.full((2, 32, 64), 2.0, np.float32),
+             "valid": np.ones((2, 32, 64), np.float32)}
+    state, metrics = steps.step(state, steps.global_batch(batch))
+    assert np.isfinite(float(metrics["loss"])) and int(state.bad_step) == -1
+    after = traverse_util.flatten_dict(jax.device_get(state.params))
+    for branch in ("small_gru", "large_gru"):  # both branches of the finest SRU learn
+        key = next(k for k in before if k[2:4] == ("gru04", branch))
+        assert np.max(np.abs(after[key] - before[key])) > 0
+
+    checkpoint = tmp_path / f"{name}.msgpack"
+    convert.save_checkpoint(checkpoint, spec, config, jax.device_get({"params": state.params, "batch_stats": state.batch_stats}))
+    sceneflow_tree(tmp_path / "sf", [np.full((32, 64), 2.0, np.float32)], left=left[0])
+    assert evaluation.main(["--checkpoint", str(checkpoint), "--dataset", "sceneflow", "--root", str(tmp_path / "sf"),
+                            "--iters", "2", "--output", str(tmp_path / "eval.json"), "--no-progress"]) == 0
+    result = json.loads((tmp_path / "eval.json").read_text())
+    assert result["model"] == name and np.isfinite(result["results"]["2"]["epe"])
+
+    image = tmp_path / "sf/frames_finalpass/TEST/A/0000/left/0000.png"
+    pair = ["--left", str(image), "--right", str(image).replace("left", "right")]
+    outputs = ["npy", "attention"] if config.has_attention else ["npy"]
+    assert predict.main(["--checkpoint", str(checkpoint), *pair, "--iters", "2", "--outputs", *outputs,
+                         "--output-dir", str(tmp_path / "out"), "--no-legend"]) == 0
+    assert np.load(tmp_path / "out/npy/0000.npy").shape == (32, 64)
+    pictures = sorted(p.name for p in (tmp_path / "out").glob("attention/*.png"))
+    assert pictures == (["0000.gru04.png", "0000.gru08.png"] if config.has_attention else [])
+    if not config.has_attention:
+        assert predict.main(["--checkpoint", str(checkpoint), *pair, "--outputs", "attention"]) == 2
+        assert "has no CSA attention maps" in capsys.readouterr().err

@@ -14,18 +14,15 @@ from skimage import data as skimage_data
 
 from selective_jax import metrics, visualize
 from selective_jax.data import frame_io
+from selective_jax.inference import Padding, pad_to_multiple, padding_for, unpad
 from selective_jax.parity import FORWARD_TOL, Fixture, fixture_state_dict
 from selective_jax.predict import (
-    Padding,
     StereoPair,
     load_predictor,
     main,
     make_demo_checkpoint,
-    pad_to_multiple,
-    padding_for,
     pairs_from_files,
     predict_pairs,
-    unpad,
 )
 
 FIXTURES = Path(__file__).parent / "fixtures"

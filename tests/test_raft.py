@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from selective_jax import parity
-from selective_jax.errors import ConfigError
-from selective_jax.models.config import RAFTConfig
 from selective_jax.convert import convert_state_dict
-from selective_jax.parts.correlation import correlation_pyramid, correlation_volume, lookup_pyramid
+from selective_jax.errors import ConfigError
 from selective_jax.models import official
+from selective_jax.models.config import RAFTConfig
 from selective_jax.models.raft import RAFTStereo
 from selective_jax.models.registry import get_model_spec
+from selective_jax.parts.correlation import correlation_pyramid, correlation_volume, lookup_pyramid
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_raft.json"
 SELECTIVE_RAFT = get_model_spec("selective_raft")

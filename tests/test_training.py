@@ -16,10 +16,11 @@ import pytest
 
 from configs import smoke
 from selective_jax import parity
-from selective_jax.training import trainer as training
 from selective_jax.convert import convert_state_dict
-from selective_jax.training.loss import sequence_loss
+from selective_jax.errors import ConfigError
 from selective_jax.models.registry import get_model_spec
+from selective_jax.training import trainer as training
+from selective_jax.training.loss import sequence_loss
 
 SELECTIVE_RAFT = get_model_spec("selective_raft")
 
@@ -314,3 +315,10 @@ def test_paper_recipes_build_for_both_models(name, steps, crop_raft, crop_igev):
         model_config = training.model_config_from(get_model_spec(model), config)
         if model == "selective_igev":
             assert model_config.max_disp == (768 if name == "middlebury_stage2" else 192)
+
+
+def test_a_zero_length_warm_up_is_refused():
+    """PyTorch's OneCycleLR divides by zero when pct_start * total_steps == 1; the rate
+    would be NaN at step 0 and the first step would write NaN parameters."""
+    with pytest.raises(ConfigError, match="zero-length warm-up"):
+        training.onecycle_schedule(1e-3, 100)

@@ -15,8 +15,8 @@ import dataclasses
 import cv2
 import numpy as np
 
-from selective_jax.errors import DatasetError
 from selective_jax.data.frame_io import DENSE_MAX_DISPARITY
+from selective_jax.errors import DatasetError
 
 # As the official augmentor: the data workers are the parallelism, so OpenCV runs single-threaded
 # in each (its own thread pool would oversubscribe the cores the workers already fill).

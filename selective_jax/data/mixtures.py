@@ -12,8 +12,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from selective_jax.errors import DatasetError
 from selective_jax.data.readers import build_dataset
+from selective_jax.errors import DatasetError
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,6 +9,7 @@ sample dicts that grain reads directly. Ground truth is decoded by ``frame_io``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import glob
 import os
 from typing import Callable
@@ -442,10 +443,8 @@ _BUILDERS: dict[str, Callable[..., FolderSource]] = {
     "kitti2012": lambda root, split=None, **kw: kitti(root, split, year=2012, **kw),
     "kitti2015": lambda root, split=None, **kw: kitti(root, split, year=2015, **kw),
     "eth3d": eth3d,
-    **{f"middlebury_{y}": (lambda y: lambda root, split=None, **kw: middlebury(root, split, year=y, **kw))(y)
-       for y in ("2005", "2006", "2014", "2021")},
-    **{f"middeval3_{r}": (lambda r: lambda root, split=None, **kw: middeval3(root, split, resolution=r, **kw))(r)
-       for r in "FHQ"},
+    **{f"middlebury_{y}": functools.partial(middlebury, year=y) for y in ("2005", "2006", "2014", "2021")},
+    **{f"middeval3_{r}": functools.partial(middeval3, resolution=r) for r in "FHQ"},
     "sintel": sintel,
     "fallingthings": falling_things,
     "tartanair": tartanair,

@@ -169,12 +169,12 @@ def make_pair(seed: int, height: int, width: int, max_disp: float = 64.0) -> dic
     y, x = np.mgrid[0:height, 0:width].astype(np.float32)
 
     # Left view: the layer nearest the camera at each pixel.
-    left_index, disp = _front_layer(layers, lambda l: l.disparity(x, y), lambda l: l.covers(x, y))
+    left_index, disp = _front_layer(layers, lambda layer: layer.disparity(x, y), lambda layer: layer.covers(x, y))
     left = _render_left(layers, left_index)
 
     # Right view: per layer, the left column that lands on each right column.
-    right_index, _ = _front_layer(layers, lambda l: l.source_column(x, y) - x,
-                                  lambda l: l.covers(l.source_column(x, y), y))
+    right_index, _ = _front_layer(layers, lambda layer: layer.source_column(x, y) - x,
+                                  lambda layer: layer.covers(layer.source_column(x, y), y))
     right = _render_right(layers, right_index, x, y)
 
     # A left pixel is matched if it lands inside the right image and no nearer layer covers it there.

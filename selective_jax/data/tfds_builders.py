@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 
 from selective_jax.data import frame_io
-from selective_jax.errors import DatasetError
 from selective_jax.data.readers import DATASET_NAMES, build_dataset
+from selective_jax.errors import DatasetError
 
 try:
     import tensorflow_datasets as tfds

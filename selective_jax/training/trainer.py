@@ -24,7 +24,8 @@ import optax
 import orbax.checkpoint as ocp
 import tqdm
 from flax.training import train_state
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 from tensorboardX import SummaryWriter
 
 from selective_jax import metrics
@@ -33,9 +34,10 @@ from selective_jax.data.mixtures import build_mixture
 from selective_jax.data.pipeline import make_train_iterator
 from selective_jax.data.readers import build_dataset
 from selective_jax.data.synthetic import SyntheticStereo
-from selective_jax.training.loss import sequence_loss
+from selective_jax.errors import ConfigError
 from selective_jax.inference import Forward, pad_to_multiple, unpad
 from selective_jax.models.registry import ModelSpec, get_model_spec
+from selective_jax.training.loss import sequence_loss
 
 BATCH_KEYS = ("left", "right", "disp", "valid")
 
@@ -63,6 +65,12 @@ def onecycle_schedule(
     final = initial / final_div_factor
     warmup_end = float(pct_start * total_steps) - 1
     last = float(total_steps - 1)
+    if warmup_end == 0:
+        # PyTorch divides by zero here; the rate would be NaN at step 0.
+        raise ConfigError(
+            f"a one-cycle schedule of {total_steps} steps with pct_start {pct_start} has a zero-length "
+            f"warm-up: train for more or fewer steps"
+        )
 
     def schedule(step):
         step = jnp.asarray(step, jnp.float32)
