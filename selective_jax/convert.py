@@ -286,6 +286,8 @@ def load_official(
     ``{"n_gru_layers": 2}``). A checkpoint of another released model than ``model`` is
     named as such.
     """
+    if arch is not None and not isinstance(arch, Mapping):
+        raise CheckpointError(f"--arch must be a JSON object of official options, e.g. '{{\"n_gru_layers\": 2}}', got {arch!r}")
     state = load_torch_state_dict(path)
     spec = identify_model(state, str(path)) if model is None else get_model_spec(model)
     config = config if config is not None else spec.config_from_official(arch or {})

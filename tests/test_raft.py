@@ -18,6 +18,7 @@ from selective_jax.models.config import RAFTConfig
 from selective_jax.models.raft import RAFTStereo
 from selective_jax.models.registry import get_model_spec
 from selective_jax.parts.correlation import correlation_pyramid, correlation_volume, lookup_pyramid
+from tests.test_eval import random_variables
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_raft.json"
 SELECTIVE_RAFT = get_model_spec("selective_raft")
@@ -90,9 +91,8 @@ def test_iterations_are_a_scan_not_an_unrolled_loop():
 @pytest.fixture(scope="module")
 def tiny_variables():
     config = SELECTIVE_RAFT.config()
-    model = RAFTStereo(config)
-    image = jnp.zeros((1, 32, 64, 3))
-    return model, model.init(jax.random.PRNGKey(0), image, image, iters=1)
+    # Drawn on the host: initialising the full model op by op took 37 s.
+    return RAFTStereo(config), random_variables(config)
 
 
 def test_test_mode_equals_last_training_prediction(tiny_variables):
