@@ -207,9 +207,7 @@ def validate(forward: Forward, variables, samples) -> dict[str, float]:
     each pair's pixels counted where ``valid`` (the loss's validity mask folded in)."""
     epes, d1s = [], []
     for sample in samples:
-        left, padding = pad_to_multiple(np.asarray(sample["left"])[None], forward.multiple)
-        right, _ = pad_to_multiple(np.asarray(sample["right"])[None], forward.multiple)
-        pred = unpad(forward(variables, left, right).disparity[0, 0], padding)
+        pred = _predict_sample(forward, variables, sample)
         epes.append(metrics.epe(pred, sample["disp"], sample["valid"]))
         d1s.append(metrics.d1(pred, sample["disp"], sample["valid"]))
     return {"epe": float(np.nanmean(epes)), "d1": float(np.nanmean(d1s))}
@@ -438,10 +436,15 @@ def _stop_if_non_finite(state: TrainState, manager: ocp.CheckpointManager, workd
         )
 
 
-def _log_prediction(writer, forward: Forward, variables, sample, step: int) -> None:
+def _predict_sample(forward: Forward, variables, sample) -> np.ndarray:
+    """One sample's (H, W) disparity: padded for the model, cropped back."""
     left, padding = pad_to_multiple(np.asarray(sample["left"])[None], forward.multiple)
     right, _ = pad_to_multiple(np.asarray(sample["right"])[None], forward.multiple)
-    pred = unpad(forward(variables, left, right).disparity[0, 0], padding)
+    return unpad(forward(variables, left, right).disparity[0, 0], padding)
+
+
+def _log_prediction(writer, forward: Forward, variables, sample, step: int) -> None:
+    pred = _predict_sample(forward, variables, sample)
     scale = max(float(np.max(sample["disp"])), 1e-6)
     writer.add_image("validation/disparity", np.clip(pred / scale, 0, 1), step, dataformats="HW")
     writer.add_image("validation/ground_truth", np.clip(sample["disp"] / scale, 0, 1), step, dataformats="HW")
