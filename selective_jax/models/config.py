@@ -264,7 +264,3 @@ class IGEVConfig(IterativeConfig):
             )
         if self.max_disp < 32 or self.max_disp % 32:
             raise ConfigError(f"max_disp must be a positive multiple of 32, got {self.max_disp}")
-
-    @property
-    def hidden_dim(self) -> int:
-        return self.hidden_dims[0]
