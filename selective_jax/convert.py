@@ -10,7 +10,9 @@ indices join the preceding name (``layer1.0.conv1`` -> ``layer1_0/conv1``); ``we
 is a conv ``kernel`` (2D+ tensors: (O, I, *k) -> (*k, I, O); transposed convs
 (I, O, *k) -> (*k, I, O) with the spatial axes flipped, the layout of Flax's
 ``nn.ConvTranspose`` with its default ``transpose_kernel=False``) or a norm ``scale`` (1D); ``running_mean``/``running_var``
-go to ``batch_stats`` as ``mean``/``var``; ``num_batches_tracked`` is dropped.
+go to ``batch_stats`` as ``mean``/``var``; ``num_batches_tracked`` is dropped; other
+parameters a code base declares (``CheckpointKeys.verbatim_leaves``, e.g. DLNR's attention
+``temperature``) keep their name and layout.
 
 Command line::
 
@@ -46,6 +48,13 @@ class FlaxTarget:
     collection: str
     path: tuple[str, ...]
     transposed_conv: bool = False
+    verbatim: bool = False
+
+    def to_flax(self, array: np.ndarray) -> np.ndarray:
+        return array if self.verbatim else to_flax_layout(array, self.transposed_conv)
+
+    def to_torch(self, array: np.ndarray) -> np.ndarray:
+        return array if self.verbatim else to_torch_layout(array, self.transposed_conv)
 
 
 def strip_data_parallel(state_dict: Mapping[str, Any]) -> dict[str, Any]:
@@ -77,6 +86,8 @@ def official_key_to_target(spec: ModelSpec, key: str) -> FlaxTarget | None:
         return FlaxTarget("params", (*parts, "bias"))
     if leaf == "weight":
         return FlaxTarget("params", (*parts, "weight"), transposed)
+    if leaf in spec.keys.verbatim_leaves:
+        return FlaxTarget("params", (*parts, leaf), verbatim=True)
     raise CheckpointError(f"checkpoint key {key!r} has a leaf name this converter does not know")
 
 
@@ -174,7 +185,7 @@ def match_state_dict(state_dict: Mapping[str, Any], spec: ModelSpec, config: Any
         if flat not in expected:
             unexpected.append(key)
             continue
-        value = to_flax_layout(array, target.transposed_conv).astype(np.float32)
+        value = target.to_flax(array).astype(np.float32)
         if value.shape != tuple(expected[flat]):
             misshaped.append(f"{key} {tuple(array.shape)} (expected {_torch_shape(expected[flat], target)})")
             misshaped_targets.add(flat)
@@ -233,7 +244,7 @@ def identify_model(state_dict: Mapping[str, Any], source: str) -> ModelSpec:
 
 
 def _torch_shape(flax_shape, target: FlaxTarget) -> tuple[int, ...]:
-    return tuple(to_torch_layout(np.empty(flax_shape, np.uint8), target.transposed_conv).shape)
+    return tuple(target.to_torch(np.empty(flax_shape, np.uint8)).shape)
 
 
 def _as_numpy(tensor: Any) -> np.ndarray:

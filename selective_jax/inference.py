@@ -155,6 +155,8 @@ class Forward:
 
     Inputs are images in [0, 255] whose size is a multiple of ``multiple``; the weights
     are an argument, so changing them (training's validation) compiles nothing new.
+    In a sweep, a final refinement (DLNR) applies to the largest count only, as a
+    test-mode forward of that count; the smaller counts are the unrefined iterations.
     """
 
     def __init__(self, spec: ModelSpec, config: Any, iters: int | Sequence[int], attention: bool = False):
@@ -199,6 +201,8 @@ class Forward:
             out = self._model.apply(variables, left, right, iters=max(self.iters), test_mode=False, mutable=mutable)
             outputs, state = out if self.attention else (out, None)
             disparity = outputs["disp_preds"][jnp.asarray([k - 1 for k in self.iters])]
+            if "final_disp" in outputs:  # DLNR refines its last prediction (the largest count)
+                disparity = disparity.at[-1].set(outputs["final_disp"])
         maps = ()
         if self.attention:
             (levels,) = state["intermediates"]["att"]

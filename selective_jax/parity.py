@@ -27,13 +27,17 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from selective_jax.convert import convert_state_dict, flax_target_for, to_torch_layout
+from selective_jax.convert import convert_state_dict, flax_target_for
 from selective_jax.models.registry import ModelSpec, get_model_spec
+from selective_jax.training.loss import valid_mask
 
 FORWARD_TOL = 2e-4  # of max(1, max|ref|)
 LOSS_RTOL = 1e-4
 GRAD_NORM_RTOL = 1e-3
 GRAD_TOL = 2e-2  # of max|ref|
+# DLNR's gate terms reach +-350, so its bounded recurrent states carry more float32
+# rounding (the fixture README's tolerances): absolute bounds by array-name prefix.
+STATE_TOLERANCES = {"dlnr": (("net", 1e-3), ("cell", 5e-3), ("hidden", 5e-3))}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,8 +58,9 @@ class Fixture:
         return cls(document["meta"], document["manifest"], arrays)
 
 
-def fixture_state_dict(manifest: list, seed: int) -> dict[str, np.ndarray]:
-    """The fixture's parameters, drawn in manifest order by the reference rule."""
+def fixture_state_dict(manifest: list, seed: int, gains: Mapping[str, float] | None = None) -> dict[str, np.ndarray]:
+    """The fixture's parameters, drawn in manifest order by the reference rule, then
+    scaled by ``gains`` (the fixture's ``meta.param_gain``, DLNR only) in float32."""
     rng = np.random.default_rng(seed)
     state: dict[str, np.ndarray] = {}
     for key, shape, dtype, alias_of in manifest:
@@ -75,6 +80,8 @@ def fixture_state_dict(manifest: list, seed: int) -> dict[str, np.ndarray]:
         else:
             value = 0.1 * rng.standard_normal(shape)
         state[key] = value if value.dtype == np.int64 else value.astype(np.float32)
+    for key, gain in (gains or {}).items():
+        state[key] = state[key] * np.float32(gain)
     return state
 
 
@@ -90,11 +97,32 @@ class Row:
         return bool(np.isfinite(self.error) and self.error <= self.tolerance)
 
 
-def _forward_row(name: str, port: np.ndarray, ref: np.ndarray) -> Row:
+def _forward_row(name: str, port: np.ndarray, ref: np.ndarray, model: str) -> Row:
     if port.shape != ref.shape:
         return Row(f"{name} (shape {port.shape} vs {ref.shape})", float("inf"), 0.0, "forward")
     error = float(np.max(np.abs(port.astype(np.float64) - ref)))
-    return Row(name, error, FORWARD_TOL * max(1.0, float(np.max(np.abs(ref)))), "forward")
+    tolerance = FORWARD_TOL * max(1.0, float(np.max(np.abs(ref))))
+    for prefix, absolute in STATE_TOLERANCES.get(model, ()):
+        if name.startswith(prefix):
+            tolerance = absolute
+    return Row(name, error, tolerance, "forward")
+
+
+def _grad_rows(prefix: str, arrays: Mapping[str, np.ndarray], grads, spec: ModelSpec) -> list[Row]:
+    """Rows for the fixture's ``<prefix><official key>`` gradients."""
+    flat_grads = traverse_util.flatten_dict(grads)
+    rows = []
+    for name in sorted(k for k in arrays if k.startswith(prefix)):
+        ref = arrays[name]
+        target = flax_target_for(spec, name[len(prefix):], ref.ndim)
+        grad = flat_grads.get(target.path) if target is not None else None
+        if grad is None:
+            rows.append(Row(f"{name} (no such parameter)", float("inf"), 0.0, "grad"))
+            continue
+        value = target.to_torch(np.asarray(grad))
+        error = float(np.max(np.abs(value - ref))) if value.shape == ref.shape else float("inf")
+        rows.append(Row(name, error, GRAD_TOL * float(np.max(np.abs(ref))), "grad"))
+    return rows
 
 
 def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> list[Row]:
@@ -107,11 +135,12 @@ def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> 
     """
     meta = fixture.meta
     spec: ModelSpec = get_model_spec(meta["model"])
-    adapter = spec.family.parity
+    adapter = spec.parity_adapter
     config = spec.config_from_official(meta["arch"], dtype=dtype)
     real = jnp.float64 if dtype == "float64" else jnp.float32
     model = spec.build(config)
-    variables = convert_state_dict(fixture_state_dict(fixture.manifest, meta["seed"]), spec, config)
+    state_dict = fixture_state_dict(fixture.manifest, meta["seed"], meta.get("param_gain"))
+    variables = convert_state_dict(state_dict, spec, config)
     variables = jax.tree_util.tree_map(lambda a: jnp.asarray(a, real), variables)
     arrays = fixture.arrays
     image1 = jnp.asarray(arrays["image1"][None], real)
@@ -121,7 +150,11 @@ def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> 
     port = adapter.forward(model, variables, image1, image2, meta["iters"])
     for name, value in port.items():
         if name in arrays:
-            rows.append(_forward_row(name, value, arrays[name]))
+            rows.append(_forward_row(name, value, arrays[name], spec.name))
+    if adapter.refinement is not None and "refine_in" in arrays:
+        refine_in = jnp.asarray(arrays["refine_in"][None], real)
+        refine_out = jax.jit(adapter.refinement, static_argnums=0)(model, variables, refine_in, image1, image2)
+        rows.append(_forward_row("refine_out", np.asarray(refine_out)[0], arrays["refine_out"], spec.name))
     if not train:
         return rows
 
@@ -142,19 +175,25 @@ def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> 
     ref_norm = float(arrays["train_grad_norm"])
     rows.append(Row("train_grad_norm", abs(grad_norm - ref_norm), GRAD_NORM_RTOL * ref_norm, "train"))
 
-    flat_grads = traverse_util.flatten_dict(grads)
-    for name in sorted(k for k in arrays if k.startswith("grad/")):
-        key = name[len("grad/"):]
-        ref = arrays[name]
-        target = flax_target_for(spec, key, ref.ndim)
-        grad = flat_grads.get(target.path) if target is not None else None
-        if grad is None:
-            rows.append(Row(f"{name} (no such parameter)", float("inf"), 0.0, "grad"))
-            continue
-        value = to_torch_layout(np.asarray(grad), target.transposed_conv)
-        error = float(np.max(np.abs(value - ref))) if value.shape == ref.shape else float("inf")
-        rows.append(Row(name, error, GRAD_TOL * float(np.max(np.abs(ref))), "grad"))
+    rows += _grad_rows("grad/", arrays, grads, spec)
+    if adapter.refinement is not None and "refine_train_loss" in arrays:
+        rows += _refinement_train_rows(adapter, model, params, others, batch, spec, arrays)
     return rows
+
+
+def _refinement_train_rows(adapter, model, params, others, batch, spec: ModelSpec, arrays) -> list[Row]:
+    """DLNR's refinement trained alone on ``-disp_gt``: the mean |error| over the loss's
+    valid pixels, and its gradients."""
+    mask = valid_mask(batch["disp"], batch["valid"], spec.loss_max_disp(spec.config()))
+
+    def loss_fn(params):
+        refined = adapter.refinement(model, {"params": params, **others}, -batch["disp"], batch["image1"], batch["image2"])
+        return jnp.sum(jnp.where(mask, jnp.abs(refined + batch["disp"]), 0.0)) / jnp.sum(mask)
+
+    loss, grads = jax.jit(jax.value_and_grad(loss_fn))(params)
+    ref_loss = float(arrays["refine_train_loss"])
+    rows = [Row("refine_train_loss", abs(float(loss) - ref_loss), LOSS_RTOL * abs(ref_loss), "train")]
+    return rows + _grad_rows("refine_grad/", arrays, grads, spec)
 
 
 def format_table(rows: list[Row], official_noise: Mapping[str, float] | None = None) -> str:

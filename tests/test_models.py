@@ -82,6 +82,23 @@ def _sep5_over_conv(small: int, inputs: int) -> int:
     return sep - _gru_weights(inputs, (3, 3)) + _gru_weights(inputs, (small, small)) - _gru_weights(inputs, (1, 1))
 
 
+def _lstm_weights(inputs: int, kernel: int, hidden: int = 128) -> int:
+    """Parameters of one ConvLSTM: four gate convs from hidden + input channels."""
+    return 4 * ((hidden + inputs) * kernel * kernel * hidden + hidden)
+
+
+# DLNR's official count less the extractor's refinement stage and output conv, which its
+# forward never calls (tests/test_dlnr.py). Its LSTMs' inputs besides the hidden state:
+# 1/4: motion features and the upsampled 1/8 state; 1/8: pooled 1/4, upsampled 1/16;
+# 1/16: the pooled 1/8 state. Selective-DLNR concatenates the context (128) into each,
+# runs a 1x1 and a 3x3 LSTM, and has CSA instead of the per-gate bias convs.
+DLNR = 57_378_681 - 828_196
+DLNR_LSTM_INPUTS = (2 * 128, 2 * 128, 128)
+DLNR_BIAS_CONVS = 3 * (128 * 4 * 128 * 9 + 4 * 128)
+SELECTIVE_DLNR = DLNR - DLNR_BIAS_CONVS + CSA + sum(
+    _lstm_weights(n + 128, 1) + _lstm_weights(n + 128, 3) - _lstm_weights(n, 3) for n in DLNR_LSTM_INPUTS
+)
+
 EXPECTED_PARAMETERS = {
     "raft_stereo": 11_116_176,  # fixture meta.n_params, paper 11.12 M
     "selective_raft": SELECTIVE_RAFT,
@@ -91,6 +108,8 @@ EXPECTED_PARAMETERS = {
     "selective_raft_k3_sep5": SELECTIVE_RAFT + sum(_sep5_over_conv(3, n) for n in SRU_INPUTS),
     "igev_stereo": 12_598_114 - IGEV_NEVER_APPLIED,  # paper 12.60 M
     "selective_igev": 13_140_932 - IGEV_NEVER_APPLIED,  # paper 13.14 M
+    "dlnr": DLNR,  # paper 57.37 M with the two modules never called
+    "selective_dlnr": SELECTIVE_DLNR,  # paper 58.09 M with them: 58.10 M here
 }
 
 
@@ -181,7 +200,8 @@ def test_contrary_equals_attention_fusion_with_kernels_and_branches_swapped():
         ("selective_raft", {"fusion": "attention", "context": "concat"}, "needs context 'csa'"),
         ("raft_stereo", {"context": "csa"}, "nothing to fuse"),
         ("selective_raft", {"context": "gate_biases"}, "takes its context in the input"),
-        ("selective_raft", {"large_cell": "lstm"}, "large_cell must be one of"),
+        ("selective_raft", {"large_cell": "lstm"}, "must both be 'lstm' or neither"),
+        ("selective_raft", {"large_cell": "gru"}, "large_cell must be one of"),
         ("selective_raft", {"hiden_dim": 64}, "no architecture option 'hiden_dim'"),
         ("raft_stereo", {"context_norm": "layer"}, "context_norm must be one of"),
     ],

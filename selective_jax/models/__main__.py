@@ -15,6 +15,8 @@ def format_table() -> str:
     lines.insert(1, "  ".join("-" * w for w in widths))
     lines.append("IGEV models count 16 parameters fewer than the official code: a BatchNorm3d that the "
                  "official hourglass builds and never applies.")
+    lines.append("DLNR models count 828,196 fewer: the extractor's refinement stage and output conv, which "
+                 "DLNR's forward never calls.")
     return "\n".join(lines)
 
 

@@ -2,8 +2,8 @@
 
 Every network of the paper runs one loop (encode both views, build a cost volume, then
 iterate look-up, recurrent update, disparity residual, and upsample); a config names the
-part that fills each slot. :class:`RAFTConfig` covers RAFT-Stereo, Selective-RAFT and the
-paper's ablations, :class:`IGEVConfig` IGEV-Stereo and Selective-IGEV. Their defaults are
+part that fills each slot. :class:`RAFTConfig` covers RAFT-Stereo, Selective-RAFT, the
+paper's ablations, DLNR and Selective-DLNR, :class:`IGEVConfig` IGEV-Stereo and Selective-IGEV. Their defaults are
 the Selective models'; the model registry (:mod:`selective_jax.models.registry`) holds one
 preset per named network. Train, eval, predict and the parity harness all build a model
 from one of these, so the architecture is described in one place.
@@ -16,12 +16,17 @@ The recurrent slots, shared by both families (paper Sec. 3.3-3.4, Tab. 1, 7):
   ``"concat"``: the plain context concatenated into the input, no attention (the
   SRU-without-CSA ablation); ``"gate_biases"``: one convolution per level turns the
   context into per-gate biases added to the GRU's z, r and q pre-activations
-  (RAFT-Stereo's and IGEV-Stereo's ``context_zqr_convs``).
+  (RAFT-Stereo's and IGEV-Stereo's ``context_zqr_convs``; DLNR's ``bias_convs``, one per
+  LSTM gate).
 * ``recurrent_unit``: ``"sru"``, two cells (small and large kernel) fused; ``"gru"``, one
-  3x3 ConvGRU (the baselines).
+  3x3 ConvGRU (RAFT-Stereo, IGEV-Stereo); ``"lstm"``, one 3x3 ConvLSTM (DLNR).
 * ``small_cell``/``large_cell`` with ``small_kernel_size``/``large_kernel_size``: an SRU
-  branch is a ConvGRU (``"conv"``, k x k) or a separable ConvGRU (``"separable"``, a (1, k)
-  GRU then a (k, 1) GRU, the official ``RaftSepConvGRU``).
+  branch is a ConvGRU (``"conv"``, k x k), a separable ConvGRU (``"separable"``, a (1, k)
+  GRU then a (k, 1) GRU, the official ``RaftSepConvGRU``) or a k x k ConvLSTM (``"lstm"``,
+  Selective-DLNR: "we just replace GRUs inside SRUs with LSTMs", Sec. 4.3).
+* ``carry_cell_state``: LSTM units only. The released DLNR overwrites every LSTM cell
+  state with the hidden state (it passes one list as both), so each step starts from
+  ``c = h``; that is the default. True carries the cell state as an LSTM means to.
 * ``fusion``: ``"attention"`` ``A*h_s + (1-A)*h_l`` (Eq. 5), ``"contrary"``
   ``(1-A)*h_s + A*h_l`` (Tab. 1's inverted weights), ``"sum"`` ``h_s + h_l`` (Tab. 1's SRU
   without CSA).
@@ -46,10 +51,12 @@ _DTYPES = {
     "float64": jnp.float64,
 }
 CONTEXTS = ("csa", "concat", "gate_biases")
-RECURRENT_UNITS = ("sru", "gru")
-CELLS = ("conv", "separable")
+RECURRENT_UNITS = ("sru", "gru", "lstm")
+CELLS = ("conv", "separable", "lstm")
 FUSIONS = ("attention", "contrary", "sum")
 CONTEXT_NORMS = ("batch", "instance", "group", "none")
+ENCODERS = ("residual", "transformer")
+FINAL_REFINEMENTS = ("none", "normalization")
 
 
 def compute_dtype(name: str):
@@ -75,7 +82,7 @@ class IterativeConfig:
       corr_levels: levels of the correlation pyramid.
       corr_radius: taps looked up on each side of the current match per level.
       context, recurrent_unit, small_cell, large_cell, small_kernel_size,
-        large_kernel_size, fusion, update_lone_level: the recurrent slots.
+        large_kernel_size, fusion, update_lone_level, carry_cell_state: the recurrent slots.
       slow_fast_gru: before each full update, update the coarser levels once more
         (the 1/16 level alone, then 1/16 and 1/8), as RAFT-Stereo's ``--slow_fast_gru``.
       dtype: compute dtype ("float32" or "bfloat16"; "float64" for exactness checks);
@@ -103,6 +110,7 @@ class IterativeConfig:
     large_kernel_size: int = 3
     fusion: str = "attention"
     update_lone_level: bool = False
+    carry_cell_state: bool = False
     slow_fast_gru: bool = False
     dtype: str = "float32"
     remat: bool = False
@@ -134,12 +142,26 @@ class IterativeConfig:
                 f"fusion {self.fusion!r} weights the SRU's branches by the CSA attention map: "
                 f"it needs context 'csa' (got {self.context!r}); use fusion 'sum' without CSA"
             )
-        if self.context == "csa" and self.recurrent_unit == "gru":
+        if self.context == "csa" and self.recurrent_unit != "sru":
             raise ConfigError(
-                "context 'csa' makes an attention map for an SRU's fusion; a single GRU has "
-                "nothing to fuse: use context 'gate_biases' or 'concat' with recurrent_unit 'gru'"
+                f"context 'csa' makes an attention map for an SRU's fusion; a single cell has "
+                f"nothing to fuse: use context 'gate_biases' or 'concat' with recurrent_unit {self.recurrent_unit!r}"
             )
+        if self.recurrent_unit == "sru" and (self.small_cell == "lstm") != (self.large_cell == "lstm"):
+            raise ConfigError(
+                f"an SRU fuses two states of one kind: small_cell and large_cell must both be 'lstm' "
+                f"or neither (got {self.small_cell!r} and {self.large_cell!r})"
+            )
+        if self.carry_cell_state and self.cell != "lstm":
+            raise ConfigError("carry_cell_state is an LSTM option: use recurrent_unit 'lstm' or SRU cells 'lstm'")
         compute_dtype(self.dtype)
+
+    @property
+    def cell(self) -> str:
+        """The kind of the recurrent cells: "lstm" or "gru" (ConvGRUs of any kernel)."""
+        if self.recurrent_unit == "lstm" or (self.recurrent_unit == "sru" and self.small_cell == "lstm"):
+            return "lstm"
+        return "gru"
 
     @property
     def has_attention(self) -> bool:
@@ -172,6 +194,17 @@ class RAFTConfig(IterativeConfig):
       motion_channels: channels of the displacement fed to the motion encoder: 1 (the
         disparity, Selective-RAFT) or 2 (RAFT-Stereo's optical-flow layout, x and a
         y that is always 0); the head predicts as many.
+      encoder: "residual" (the encoders above) or "transformer": DLNR's channel-attention
+        transformer U-Net, one network for the context (its three levels) and, through
+        ``volume_conv`` (a residual block and a 3x3 conv to ``feature_dim``), the
+        features; its context has 2 * transformer_width channels, so hidden_dim must be
+        that (128); n_downsample must be 2, and the residual encoders' options
+        (context_norm, shared_backbone, encoder_dims, context_levels) do not apply.
+      transformer_width, transformer_blocks: the transformer's embedding width and
+        blocks per level (official 64 and (4, 6, 6, 8)); narrower ones are for tests.
+      final_refinement: "none", or "normalization": DLNR's normalization refinement of
+        the last prediction, run as released only when the whole batch's final
+        prediction is positive (``parts.normalization_refinement``).
     """
 
 
@@ -183,10 +216,19 @@ class RAFTConfig(IterativeConfig):
     feature_dim: int = 256
     context_levels: int = 3
     motion_channels: int = 1
+    encoder: str = "residual"
+    transformer_width: int = 64
+    transformer_blocks: tuple[int, int, int, int] = (4, 6, 6, 8)
+    final_refinement: str = "none"
 
     def __post_init__(self):
         object.__setattr__(self, "encoder_dims", tuple(self.encoder_dims))
+        object.__setattr__(self, "transformer_blocks", tuple(self.transformer_blocks))
         super().__post_init__()
+        _choice(self, "encoder", ENCODERS)
+        _choice(self, "final_refinement", FINAL_REFINEMENTS)
+        if self.encoder == "transformer":
+            self._check_transformer_encoder()
         if len(self.encoder_dims) != 3:
             raise ConfigError(f"encoder_dims needs three widths, got {self.encoder_dims}")
         if not 0 <= self.n_downsample <= 3:
@@ -205,6 +247,25 @@ class RAFTConfig(IterativeConfig):
             )
         if self.motion_channels not in (1, 2):
             raise ConfigError(f"motion_channels must be 1 or 2, got {self.motion_channels}")
+
+    def _check_transformer_encoder(self) -> None:
+        if self.hidden_dim != 2 * self.transformer_width or self.n_downsample != 2:
+            raise ConfigError(
+                f"the transformer encoder gives 2 * transformer_width ({2 * self.transformer_width}) context "
+                f"channels at 1/4: it needs hidden_dim {2 * self.transformer_width} and n_downsample 2, got "
+                f"{self.hidden_dim} and {self.n_downsample}"
+            )
+        if len(self.transformer_blocks) != 4 or min(self.transformer_blocks) < 1:
+            raise ConfigError(f"transformer_blocks needs 4 positive counts, got {self.transformer_blocks}")
+        defaults = {f.name: f.default for f in dataclasses.fields(RAFTConfig)}
+        residual_only = [
+            name for name in ("context_norm", "shared_backbone", "encoder_dims", "context_levels")
+            if getattr(self, name) != defaults[name]
+        ]
+        if residual_only:
+            raise ConfigError(
+                f"{', '.join(residual_only)} configure the residual encoders; the transformer encoder has no such option"
+            )
 
     @property
     def downsample_factor(self) -> int:

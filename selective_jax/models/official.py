@@ -17,6 +17,8 @@ import jax
 import numpy as np
 
 from selective_jax.errors import ConfigError
+from selective_jax.models.config import compute_dtype
+from selective_jax.parts.normalization_refinement import NormalizationRefinement
 from selective_jax.training.loss import sequence_loss
 
 # The official train_stereo.py arguments each code base's model reads (others are accepted
@@ -27,6 +29,8 @@ RAFT_STEREO_ARGS = (
     "context_norm", "shared_backbone", "slow_fast_gru", "corr_implementation",
 )
 IGEV_ARGS = ("hidden_dims", "n_downsample", "n_gru_layers", "corr_levels", "corr_radius", "max_disp")
+# DLNR's train_stereo.py also has --shared_backbone and --slow_fast_gru; its model reads neither.
+DLNR_ARGS = ("hidden_dims", "n_downsample", "n_gru_layers", "corr_levels", "corr_radius", "corr_implementation")
 # RAFT-Stereo's correlation implementations: all compute the same lookup ("alt" on the fly,
 # "*_cuda" as CUDA kernels), so each maps onto the port's one implementation.
 CORR_IMPLEMENTATIONS = ("reg", "alt", "reg_cuda", "alt_cuda")
@@ -67,6 +71,7 @@ class CheckpointKeys:
       transposed_convs: regexes of official module paths that are transposed convs.
       unused_prefixes: config -> official key prefixes the official forward never uses
         (their tensors exist in checkpoints but not in the Flax model).
+      verbatim_leaves: parameter names other than weight/bias, copied as they are.
     """
 
     module_prefixes: Mapping[str, tuple[str, ...]] = dataclasses.field(
@@ -75,6 +80,7 @@ class CheckpointKeys:
     key_renames: tuple[tuple[str, str], ...] = ((r"\.downsample\.1\.", ".norm3."),)
     transposed_convs: tuple[str, ...] = ()
     unused_prefixes: Callable[[Any], tuple[str, ...]] = lambda config: ()
+    verbatim_leaves: tuple[str, ...] = ()
 
     def is_transposed_conv(self, module_path: str) -> bool:
         return any(re.fullmatch(pattern, module_path) for pattern in self.transposed_convs)
@@ -151,6 +157,44 @@ IGEV_STEREO_KEYS = CheckpointKeys(
 )
 
 
+def _dlnr_unused(config) -> tuple[str, ...]:
+    # The extractor builds a refinement stage and an output conv its forward never calls;
+    # the update block always builds three LSTMs.
+    unused = ["extractor.refinement.", "extractor.output."]
+    if config.n_gru_layers < 3:
+        unused.append("update_block.lstm32.")
+    if config.n_gru_layers < 2:
+        unused.append("update_block.lstm16.")
+    return tuple(unused)
+
+
+DLNR_KEYS = CheckpointKeys(
+    key_renames=(
+        (r"\.downsample\.1\.", ".norm3."),
+        # The extractor registers its context heads twice (outputsNN lists hold the same
+        # modules); both names land on one Flax module.
+        (r"^extractor\.outputs04\.0\.", "extractor.decoder_level1."),
+        (r"^extractor\.outputs04\.1\.", "extractor.decoder_level1_copy."),
+        (r"^extractor\.outputs08\.0\.", "extractor.reduce_chan_level2."),
+        (r"^extractor\.outputs08\.1\.", "extractor.reduce_chan_level2_copy."),
+        (r"^extractor\.outputs16\.[01]\.", "extractor.output16."),
+        # Wrapper modules the port does not have: patch_embed.proj, Downsample/Upsample's
+        # body.0, LayerNorm's body.
+        (r"\.patch_embed\.proj\.", ".patch_embed."),
+        (r"\.body\.0\.", "."),
+        (r"\.(norm[12])\.body\.", r".\1."),
+        # LSTMs named after a 1/8 base like RAFT-Stereo's GRUs (applied in order).
+        (r"^update_block\.lstm08\.", "update_block.gru04."),
+        (r"^update_block\.lstm16\.", "update_block.gru08."),
+        (r"^update_block\.lstm32\.", "update_block.gru16."),
+        (r"^update_block\.flow_head\.", "update_block.disp_head."),
+    ),
+    transposed_convs=(r"normalizationRefinement\.deconv[1-4][ab]\.conv1\.conv",),
+    unused_prefixes=_dlnr_unused,
+    verbatim_leaves=("temperature",),
+)
+
+
 # --------------------------------------------------------------------------- parity adapters
 
 
@@ -170,10 +214,13 @@ class ParityAdapter:
 
     forward: Callable[..., dict[str, np.ndarray]]
     train_loss: Callable[..., jax.Array]
+    refinement: Callable[..., jax.Array] | None = None
+    """DLNR: (model, variables, disp, image1, image2) -> the final refinement alone on a
+    disparity in the official sign (the fixture's ``refine_in`` -> ``refine_out``)."""
 
 
 # Per-level intermediates of parts.context: each becomes <name><level> in a fixture.
-_LEVEL_ARRAYS = ("net", "inp", "att", "cz", "cr", "cq")
+_LEVEL_ARRAYS = ("net", "inp", "att", "cz", "cr", "cq", "bi", "bf", "bc", "bo")
 
 
 def _level_arrays(inter: Mapping[str, Any]) -> dict[str, np.ndarray]:
@@ -198,10 +245,17 @@ def _jit_forward(fn: Callable) -> Callable:
     return jax.jit(fn, compiler_options=options)
 
 
-def _raft_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:
+def _intermediates_forward(model, variables, image1, image2, iters):
     apply = _jit_forward(functools.partial(model.apply, iters=iters, test_mode=False, mutable=["intermediates"]))
     out, state = apply(variables, image1, image2)
-    inter = state["intermediates"]
+    return out, state["intermediates"]
+
+
+def _raft_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:
+    return _raft_arrays(*_intermediates_forward(model, variables, image1, image2, iters))
+
+
+def _raft_arrays(out, inter) -> dict[str, np.ndarray]:
     step = inter["refinement"]
     return {
         # The official RAFTs predict negative disparity.
@@ -221,7 +275,42 @@ def _raft_train_loss(model, params, others, batch, iters, max_disp):
         {"params": params, **others}, batch["image1"], batch["image2"], iters=iters, train=True
     )
     # The official RAFTs train on -disp_gt; the absolute errors and the mask are the same.
-    return sequence_loss(out["disp_preds"], batch["disp"], batch["valid"], max_disp=max_disp)[0]
+    return sequence_loss(
+        out["disp_preds"], batch["disp"], batch["valid"], final_disp=out.get("final_disp"),
+        refinement_fired=out.get("refinement_fired"), max_disp=max_disp,
+    )[0]
+
+
+_EXTRACTOR_ARRAYS = {
+    "enc1": "ext_enc1", "enc2": "ext_enc2", "enc3": "ext_enc3", "latent": "ext_latent",
+    "dec3": "ext_dec3", "dec2": "ext_dec2", "features": "ext_v",
+}
+
+
+def _dlnr_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:
+    out, inter = _intermediates_forward(model, variables, image1, image2, iters)
+    arrays = _raft_arrays(out, inter)
+    arrays["disp_final"] = -np.asarray(out["final_disp"])[0]
+    for name, fixture_name in _EXTRACTOR_ARRAYS.items():
+        arrays[fixture_name] = nchw(inter["extractor"][name][0])
+    block = inter["refinement"]["update_block"]
+    for level in range(model.config.n_gru_layers):
+        for state in ("cell", "hidden"):
+            per_iteration = block[f"{state}{level}"][0]
+            arrays[f"{state}{level}_first"] = nchw(per_iteration[0])
+            arrays[f"{state}{level}_last"] = nchw(per_iteration[-1])
+    return arrays
+
+
+def _dlnr_refinement(model, variables, disp, image1, image2) -> jax.Array:
+    own = {collection: tree["normalizationRefinement"] for collection, tree in variables.items()}
+    module = NormalizationRefinement(compute_dtype(model.config.dtype))
+
+    def normalize(image):
+        return 2 * (image / 255.0) - 1.0
+
+    # The official sign: the input and the output are negative disparities.
+    return disp - module.apply(own, -disp, normalize(image1), normalize(image2))
 
 
 def _igev_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:
@@ -266,4 +355,5 @@ def _igev_train_loss(model, params, others, batch, iters, max_disp):
 
 
 RAFT_PARITY = ParityAdapter(_raft_forward, _raft_train_loss)
+DLNR_PARITY = ParityAdapter(_dlnr_forward, _raft_train_loss, _dlnr_refinement)
 IGEV_PARITY = ParityAdapter(_igev_forward, _igev_train_loss)

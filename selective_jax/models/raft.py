@@ -1,14 +1,38 @@
-"""The RAFT family (paper Sec. 3, Fig. 2): RAFT-Stereo, Selective-RAFT and the paper's
-ablations, as :class:`~selective_jax.models.config.RAFTConfig` composes them.
+"""The RAFT family (paper Sec. 3, Fig. 2): RAFT-Stereo, Selective-RAFT, the paper's
+ablations, DLNR and Selective-DLNR (Tab. 5), as :class:`~selective_jax.models.config.RAFTConfig`
+composes them.
 
 1. Features of both views (``parts.encoders.FeatureEncoder``, instance norm, one batch),
    or, with ``shared_backbone``, the context network's trunk on both views and a
-   residual block and a 3x3 conv (``conv2``).
+   residual block and a 3x3 conv (``conv2``); with the ``transformer`` encoder (DLNR),
+   the extractor's 1/4 decoder input through ``volume_conv`` (a residual block, a 3x3 conv).
 2. The all-pairs 1D correlation pyramid (``parts.correlation``).
-3. Context (``parts.encoders.ContextEncoder``) -> hidden states and the recurrent
-   context (``parts.context``: CSA, plain, or RAFT-Stereo's per-gate biases).
+3. Context (``parts.encoders.ContextEncoder``, or the transformer's context heads) ->
+   hidden states and the recurrent context (``parts.context``: CSA, plain, or per-gate
+   biases).
 4. Iterations (``parts.refinement``) with the multi-level update block of the config's
-   recurrent units (``parts.update``, ``parts.cells``), then convex upsampling.
+   recurrent units (``parts.update``, ``parts.cells``: GRUs, LSTMs, SRUs), then convex
+   upsampling.
+5. DLNR only: the normalization refinement of the last prediction
+   (``parts.normalization_refinement``), where the whole batch's prediction is positive.
+
+Selective-DLNR (paper Tab. 5) has no official code; its construction, derived from the
+paper and DLNR's code:
+
+* "we just replace GRUs inside SRUs with LSTMs" (Sec. 4.3): each level's unit is an SRU
+  whose two branches are ConvLSTMs, 1x1 and 3x3 (Selective-RAFT's kernels, Sec. 3.4),
+  fused by the CSA attention map (Eq. 5), cell and hidden states alike;
+* the context enters as in Selective-RAFT and Selective-IGEV, which drop their baselines'
+  per-gate context convolutions for CSA (Sec. 3.3): ``cam(relu(c)) * relu(c)``
+  concatenated into every branch's input, ``sam`` giving the attention map; DLNR's
+  ``bias_convs`` are gone;
+* everything else is DLNR's: the transformer extractor, the correlation pyramid, the
+  2-channel motion encoder and flow head, the update of a lone level, the LSTM cell
+  state overwritten as released, the normalization refinement.
+
+That is 723,042 parameters more than DLNR (the 1x1 branches and the wider inputs, less
+the bias convolutions, plus CSA): 58.10 M with the official code's never-called modules,
+the paper's 58.09 M (57.37 M + 0.72 M).
 
 Inputs are NHWC images with values in [0, 255]. The model predicts positive disparity
 (left x minus right x). The official code represents disparity as a negative
@@ -17,8 +41,10 @@ follow that convention (``coords1 = x + official_disp``) and only the outputs ar
 negated.
 
 Intermediates (``mutable=['intermediates']``) are sown in the positive convention:
-``fmap1``, ``fmap2``, ``net``, ``inp`` and ``att`` or ``cz``/``cr``/``cq`` (one per
-level), and per iteration (under ``refinement``) ``lookup``, ``delta_disp`` and ``mask``.
+``fmap1``, ``fmap2``, ``net``, ``inp`` and ``att`` or the gate biases (one per level),
+per iteration (under ``refinement``) ``lookup``, ``delta_disp`` and ``mask`` (and the
+LSTMs' ``cell<l>``, ``hidden<l>`` under ``refinement/update_block``), and the
+transformer extractor's maps under ``extractor``.
 """
 
 from __future__ import annotations
@@ -32,14 +58,30 @@ from selective_jax.parts.context import hidden_and_context
 from selective_jax.parts.correlation import MatchPyramid, correlation_pyramid, correlation_volume
 from selective_jax.parts.encoders import ContextEncoder, FeatureEncoder, ResidualBlock
 from selective_jax.parts.layers import conv
+from selective_jax.parts.normalization_refinement import NormalizationRefinement
 from selective_jax.parts.refinement import prepare_stereo_pair, refinement_scan
+from selective_jax.parts.transformer import TransformerExtractor
 from selective_jax.parts.update import UpdateBlockSpec
 from selective_jax.parts.upsample import convex_upsample
+
+TRANSFORMER_SIZE_MULTIPLE = 32  # the extractor's latent level is at 1/32
 
 
 def size_multiple(config: RAFTConfig) -> int:
     """Image sizes must divide into the context network's coarsest level."""
+    if config.encoder == "transformer":
+        return TRANSFORMER_SIZE_MULTIPLE
     return config.downsample_factor * 2 ** (config.computed_context_levels - 1)
+
+
+def refine_final(refinement: nn.Module, disp: jax.Array, image1: jax.Array, image2: jax.Array):
+    """DLNR's last step, as released: where the whole batch's prediction is positive (the
+    official ``disp.max() < 0`` in its negative convention), ``disp + refinement(disp)``
+    (the refinement returns a whole disparity, added to its input); else ``disp``.
+    Returns the final prediction and whether the refinement fired."""
+    fired = jnp.min(disp) > 0
+    refined = disp + refinement(disp, image1, image2).astype(disp.dtype)
+    return jnp.where(fired, refined, disp), fired
 
 
 class RAFTStereo(nn.Module):
@@ -52,9 +94,46 @@ class RAFTStereo(nn.Module):
     iterations from a given disparity instead of zero. ``train`` is accepted for a
     signature shared with the IGEV family; it changes nothing here because the
     official training keeps every 2D batch norm frozen and uses no dropout.
+
+    With ``final_refinement`` (DLNR) test mode returns the refined prediction, and the
+    training outputs add ``final_disp`` (B, H, W), the forward's last prediction, and
+    ``refinement_fired``: the official sequence loss then counts ``final_disp`` as one
+    more prediction (:func:`~selective_jax.training.loss.sequence_loss`).
     """
 
     config: RAFTConfig = RAFTConfig()
+
+    def context_and_features(self, images: jax.Array, batch: int, dtype) -> tuple[list, jax.Array]:
+        """The context levels of the left images and the features of both (``images``:
+        left then right, one batch), by the config's encoder."""
+        cfg = self.config
+
+        def feature_head(trunk, name):  # on a trunk shared with the context
+            fmaps = ResidualBlock(trunk.shape[-1], "instance", 1, dtype, name=f"{name}_0")(trunk)
+            return conv(cfg.feature_dim, kernel_size=3, padding=1, dtype=dtype, name=f"{name}_1")(fmaps)
+
+        if cfg.encoder == "transformer":
+            extractor = TransformerExtractor(cfg.transformer_width, cfg.transformer_blocks, dtype, name="extractor")
+            levels, trunk = extractor(images, context_batch=batch)
+            return levels, feature_head(trunk, "volume_conv")
+        dims = (cfg.hidden_dim,) * 3
+        context_network = ContextEncoder(
+            output_dims=(dims, dims),
+            norm=cfg.context_norm,
+            n_downsample=cfg.n_downsample,
+            num_levels=cfg.computed_context_levels,
+            dtype=dtype,
+            widths=cfg.encoder_dims,
+            name="cnet",
+        )
+        if cfg.shared_backbone:
+            levels, trunk = context_network(images, context_batch=batch)
+            return levels, feature_head(trunk, "conv2")
+        levels, _ = context_network(images[:batch])
+        features = FeatureEncoder(
+            output_dim=cfg.feature_dim, n_downsample=cfg.n_downsample, dtype=dtype, widths=cfg.encoder_dims, name="fnet"
+        )(images)
+        return levels, features
 
     @nn.compact
     def __call__(
@@ -75,30 +154,13 @@ class RAFTStereo(nn.Module):
         # Instance norm is per sample, so both views go through an encoder as one batch.
         images = jnp.concatenate([image1, image2], axis=0)
 
-        dims = (cfg.hidden_dim,) * 3
-        context_network = ContextEncoder(
-            output_dims=(dims, dims),
-            norm=cfg.context_norm,
-            n_downsample=cfg.n_downsample,
-            num_levels=cfg.computed_context_levels,
-            dtype=dtype,
-            widths=cfg.encoder_dims,
-            name="cnet",
-        )
-        if cfg.shared_backbone:
-            levels, trunk = context_network(images, context_batch=batch)
-            fmaps = ResidualBlock(trunk.shape[-1], "instance", 1, dtype, name="conv2_0")(trunk)
-            fmaps = conv(cfg.feature_dim, kernel_size=3, padding=1, dtype=dtype, name="conv2_1")(fmaps)
-        else:
-            levels, _ = context_network(image1)
-            fmaps = FeatureEncoder(
-                output_dim=cfg.feature_dim, n_downsample=cfg.n_downsample, dtype=dtype,
-                widths=cfg.encoder_dims, name="fnet",
-            )(images)
+        levels, fmaps = self.context_and_features(images, batch, dtype)
         fmap1, fmap2 = fmaps[:batch], fmaps[batch:]
         self.sow("intermediates", "fmap1", fmap1)
         self.sow("intermediates", "fmap2", fmap2)
-        net, context = hidden_and_context(self, levels, cfg.context, cfg.n_gru_layers, dtype)
+        net, context = hidden_and_context(self, levels, cfg.context, cfg.n_gru_layers, dtype, cfg.cell)
+        if cfg.carry_cell_state:
+            net = tuple((h, h) for h in net)  # the official LSTM starts from c = h
 
         height, width = fmap1.shape[1:3]
         coords0 = jnp.broadcast_to(jnp.arange(width, dtype=real), (batch, height, width))
@@ -116,8 +178,13 @@ class RAFTStereo(nn.Module):
         mask0 = jnp.zeros((batch, height, width, 9 * factor**2), dtype)
         scan = refinement_scan(cfg, iters)(block, cfg.corr_radius, test_mode, dtype, name="refinement")
         (_, coords1, mask), per_iteration = scan((net, coords1, mask0), context, volume)
+        refinement = (
+            NormalizationRefinement(dtype, name="normalizationRefinement")
+            if cfg.final_refinement == "normalization" else None
+        )
         if test_mode:
-            return -convex_upsample(coords1 - coords0, mask, factor)
+            disp = -convex_upsample(coords1 - coords0, mask, factor)
+            return disp if refinement is None else refine_final(refinement, disp, image1, image2)[0]
         # All iterations in one batch: (iters, B, ...) -> (iters * B, ...).
         states, masks = per_iteration
         disp_preds = -convex_upsample(
@@ -125,4 +192,7 @@ class RAFTStereo(nn.Module):
             masks.reshape(iters * batch, height, width, masks.shape[-1]),
             factor,
         )
-        return {"disp_preds": disp_preds.reshape(iters, batch, *disp_preds.shape[1:])}
+        out = {"disp_preds": disp_preds.reshape(iters, batch, *disp_preds.shape[1:])}
+        if refinement is not None:
+            out["final_disp"], out["refinement_fired"] = refine_final(refinement, out["disp_preds"][-1], image1, image2)
+        return out

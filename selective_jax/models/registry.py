@@ -55,6 +55,7 @@ class ModelSpec:
         recognised as by its keys).
       train_max_disp: the official training's validity bound on |gt| (px); None: the
         config's ``max_disp`` (the IGEV family).
+      parity: how its outputs line up with a fixture, where not its family's.
     """
 
     name: str
@@ -66,10 +67,15 @@ class ModelSpec:
     keys: official.CheckpointKeys
     released: bool = False
     train_max_disp: float | None = 192.0
+    parity: official.ParityAdapter | None = None
 
     @property
     def config_cls(self) -> type:
         return self.family.config_cls
+
+    @property
+    def parity_adapter(self) -> official.ParityAdapter:
+        return self.parity or self.family.parity
 
     def config(self, **fields) -> Any:
         """This network's config, with ``fields`` (architecture options) on top."""
@@ -128,6 +134,13 @@ _SELECTIVE_RAFT = dict(
     family=RAFT, official_args=official.SELECTIVE_RAFT_ARGS, keys=official.SELECTIVE_RAFT_KEYS,
 )
 _BASELINE = dict(context="gate_biases", recurrent_unit="gru", update_lone_level=True)
+# DLNR's slots: the transformer extractor, RAFT-Stereo's 2-channel motion and head, the
+# normalization refinement; Selective-DLNR swaps its LSTMs for an SRU of two LSTMs with CSA.
+_DLNR = dict(
+    family=RAFT, official_args=official.DLNR_ARGS, keys=official.DLNR_KEYS, train_max_disp=700.0,
+    parity=official.DLNR_PARITY,
+)
+_DLNR_SLOTS = dict(encoder="transformer", motion_channels=2, update_lone_level=True, final_refinement="normalization")
 
 MODELS: dict[str, ModelSpec] = {
     spec.name: spec
@@ -150,6 +163,14 @@ MODELS: dict[str, ModelSpec] = {
         ModelSpec("selective_raft_k3_sep5", "Selective-RAFT 3x3 + 1x5",
                   preset=dict(small_kernel_size=3, large_cell="separable", large_kernel_size=5),
                   paper="Tab. 7 row '3x3 + 1x5'", **_SELECTIVE_RAFT),
+        ModelSpec(
+            "dlnr", "DLNR", preset=dict(_DLNR_SLOTS, context="gate_biases", recurrent_unit="lstm"),
+            paper="baseline of Tab. 5; 57.37 M", released=True, **_DLNR,
+        ),
+        ModelSpec(
+            "selective_dlnr", "Selective-DLNR", preset=dict(_DLNR_SLOTS, small_cell="lstm", large_cell="lstm"),
+            paper="Tab. 5; 58.09 M", **_DLNR,
+        ),
         ModelSpec(
             "igev_stereo", "IGEV-Stereo", IGEV, dict(_BASELINE, mask_feature_scale=1.0),
             "baseline of Tab. 5, 6; 12.60 M", official.IGEV_ARGS, official.IGEV_STEREO_KEYS,

@@ -5,6 +5,8 @@
   (RAFT-Stereo's ``cz``, ``cr``, ``cq``).
 * :class:`SeparableConvGRU`: a (1, k) GRU update followed by a (k, 1) one on the same
   input (the official ``SepConvGRU`` / ``RaftSepConvGRU``).
+* :class:`ConvLSTM`: DLNR's convolutional LSTM, optionally with per-gate context biases
+  (DLNR's ``bi``, ``bf``, ``bc``, ``bo``); its state is ``(cell, hidden)``.
 * :class:`SelectiveRecurrentUnit`: two cells on the same input, a small-kernel branch
   (high-frequency detail: edges, thin objects) and a large-kernel one (smooth regions),
   fused (Eq. 5 and the paper's ablations, Tab. 1):
@@ -26,7 +28,11 @@ import jax.numpy as jnp
 
 from selective_jax.parts.layers import Dtype, conv
 
-BASELINE_KERNEL_SIZE = 3  # RAFT-Stereo's and IGEV-Stereo's ConvGRU
+BASELINE_KERNEL_SIZE = 3  # RAFT-Stereo's, IGEV-Stereo's and DLNR's cells
+# Per-gate context biases, in the order the official context convolutions split them,
+# and the official name of those convolutions.
+GATE_BIASES = {"gru": ("cz", "cr", "cq"), "lstm": ("bi", "bf", "bc", "bo")}
+GATE_BIAS_CONVS = {"gru": "context_zqr_convs", "lstm": "bias_convs"}
 
 
 def _gru_update(
@@ -82,14 +88,52 @@ class SeparableConvGRU(nn.Module):
         return _gru_update(h, x, (self.kernel_size, 1), "2", self.dtype)
 
 
+class ConvLSTM(nn.Module):
+    """DLNR's convolutional LSTM (official ``LSTM``): gates ``conv_it``, ``conv_ft``,
+    ``conv_c_t``, ``conv_ot`` on ``[h, x]``, each with an optional context bias
+    (``gate_biases`` (bi, bf, bc, bo)); returns ``(c, h)``.
+
+    ``state`` is ``(c, h)``, or only ``h``: the released DLNR passes one list as both
+    its cell and hidden states, so every returned cell state is overwritten by the
+    hidden state and each step starts from ``c = h`` (reproduced by default; the
+    ``carry_cell_state`` option of the model configs keeps the two apart).
+    """
+
+    kernel_size: int = 3
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(
+        self, state: jax.Array | tuple[jax.Array, jax.Array], x: jax.Array,
+        gate_biases: Sequence[jax.Array] | None = None,
+    ) -> tuple[jax.Array, jax.Array]:
+        c, h = state if isinstance(state, tuple) else (state, state)
+        hx = jnp.concatenate([h, x], axis=-1)
+
+        def gate(name, index):
+            pre_activation = conv(h.shape[-1], kernel_size=self.kernel_size, dtype=self.dtype, name=name)(hx)
+            return pre_activation if gate_biases is None else pre_activation + gate_biases[index]
+
+        forget = nn.sigmoid(gate("conv_ft", 1))
+        write = nn.sigmoid(gate("conv_it", 0))
+        candidate = jnp.tanh(gate("conv_c_t", 2))
+        c = c * forget + write * candidate
+        h = nn.sigmoid(gate("conv_ot", 3)) * jnp.tanh(c)
+        return c, h
+
+
 def make_cell(kind: str, kernel_size: int, dtype: Dtype, name: str) -> nn.Module:
-    """A ``"conv"`` (:class:`ConvGRU`) or ``"separable"`` (:class:`SeparableConvGRU`) cell."""
-    cell = {"conv": ConvGRU, "separable": SeparableConvGRU}[kind]
+    """A ``"conv"`` (:class:`ConvGRU`), ``"separable"`` (:class:`SeparableConvGRU`) or
+    ``"lstm"`` (:class:`ConvLSTM`) cell."""
+    cell = {"conv": ConvGRU, "separable": SeparableConvGRU, "lstm": ConvLSTM}[kind]
     return cell(kernel_size, dtype, name=name)
 
 
-def fuse(fusion: str, small: jax.Array, large: jax.Array, attention: jax.Array | None) -> jax.Array:
-    """Combine an SRU's two branches (module docstring); ``attention`` (B, H, W, 1) in (0, 1)."""
+def fuse(fusion: str, small, large, attention: jax.Array | None):
+    """Combine an SRU's two branches (module docstring); ``attention`` (B, H, W, 1) in (0, 1).
+    LSTM branches fuse their cell and hidden states alike."""
+    if isinstance(small, tuple):
+        return tuple(fuse(fusion, s, g, attention) for s, g in zip(small, large))
     if fusion == "sum":
         return small + large
     if attention is None:
@@ -102,7 +146,8 @@ def fuse(fusion: str, small: jax.Array, large: jax.Array, attention: jax.Array |
 
 
 class SelectiveRecurrentUnit(nn.Module):
-    """The SRU (Eq. 5): two cells (``small_gru``, ``large_gru``) on one input, fused."""
+    """The SRU (Eq. 5): two cells (``small_gru``, ``large_gru``) on one input, fused.
+    With LSTM cells (Selective-DLNR) both branches start from the same ``(c, h)``."""
 
     small_cell: str = "conv"
     small_kernel_size: int = 1
@@ -112,16 +157,19 @@ class SelectiveRecurrentUnit(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, h: jax.Array, x: jax.Array, attention: jax.Array | None = None) -> jax.Array:
-        small = make_cell(self.small_cell, self.small_kernel_size, self.dtype, "small_gru")(h, x)
-        large = make_cell(self.large_cell, self.large_kernel_size, self.dtype, "large_gru")(h, x)
+    def __call__(self, state, x: jax.Array, attention: jax.Array | None = None):
+        small = make_cell(self.small_cell, self.small_kernel_size, self.dtype, "small_gru")(state, x)
+        large = make_cell(self.large_cell, self.large_kernel_size, self.dtype, "large_gru")(state, x)
         return fuse(self.fusion, small, large, attention)
 
 
 def recurrent_unit(config, dtype: Dtype, name: str) -> nn.Module:
-    """A level's unit by the config's ``recurrent_unit``: an SRU or the baselines' ConvGRU."""
+    """A level's unit by the config's ``recurrent_unit``: an SRU, or the baselines' ConvGRU
+    or ConvLSTM."""
     if config.recurrent_unit == "gru":
         return ConvGRU(BASELINE_KERNEL_SIZE, dtype, name=name)
+    if config.recurrent_unit == "lstm":
+        return ConvLSTM(BASELINE_KERNEL_SIZE, dtype, name=name)
     return SelectiveRecurrentUnit(
         config.small_cell, config.small_kernel_size, config.large_cell, config.large_kernel_size,
         config.fusion, dtype, name=name,

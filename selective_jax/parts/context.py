@@ -9,9 +9,10 @@ config's ``context``:
   the attention map that fuses an SRU's branches. One CAE and one SAE (``cam``,
   ``sam``) serve every level, as in the official models.
 * ``"concat"``: the plain context concatenated into the input, no attention.
-* ``"gate_biases"``: one 3x3 conv per level (``context_zqr_convs_<level>``) maps the
-  context to three biases added to the GRU's z, r and q pre-activations, computed once
-  before the iterations (RAFT-Stereo, IGEV-Stereo).
+* ``"gate_biases"``: one 3x3 conv per level maps the context to one bias per gate,
+  added to the cell's pre-activations, computed once before the iterations: a GRU's z,
+  r, q (RAFT-Stereo's and IGEV-Stereo's ``context_zqr_convs_<level>``), an LSTM's i, f,
+  c, o (DLNR's ``bias_convs_<level>``).
 """
 
 from __future__ import annotations
@@ -23,16 +24,17 @@ import jax
 import jax.numpy as jnp
 
 from selective_jax.parts.attention import ChannelAttentionEnhancement, SpatialAttentionExtractor
+from selective_jax.parts.cells import GATE_BIAS_CONVS, GATE_BIASES
 from selective_jax.parts.layers import Dtype, conv
 
 
 class RecurrentContext(NamedTuple):
     """Per level, finest first: ``inp`` (concatenated into the unit's input) or None,
-    ``attention`` (B, H, W, 1) CSA maps or None, ``gate_biases`` (cz, cr, cq) or None."""
+    ``attention`` (B, H, W, 1) CSA maps or None, ``gate_biases`` (one per gate) or None."""
 
     inp: tuple[jax.Array, ...] | None = None
     attention: tuple[jax.Array, ...] | None = None
-    gate_biases: tuple[tuple[jax.Array, jax.Array, jax.Array], ...] | None = None
+    gate_biases: tuple[tuple[jax.Array, ...], ...] | None = None
 
 
 def hidden_and_context(
@@ -41,25 +43,27 @@ def hidden_and_context(
     mode: str,
     n_gru_layers: int,
     dtype: Dtype,
+    cell: str = "gru",
 ) -> tuple[tuple[jax.Array, ...], RecurrentContext]:
     """The initial hidden states and the recurrent context of the context network's
-    ``levels`` ((hidden, context) per level, finest first).
+    ``levels`` ((hidden, context) per level, finest first) for ``cell`` ("gru" or "lstm").
 
-    Builds its layers (``cam``/``sam`` or ``context_zqr_convs_<level>``) in ``module``,
-    the calling model, whose official names they keep, and sows ``net``, ``inp`` and
-    ``att`` or ``cz``/``cr``/``cq`` (one entry per level) as intermediates.
+    Builds its layers (``cam``/``sam`` or the gate-bias convs) in ``module``, the calling
+    model, whose official names they keep, and sows ``net``, ``inp`` and ``att`` or the
+    gate biases (``cz``/``cr``/``cq``, ``bi``/``bf``/``bc``/``bo``; one entry per level).
     """
     net = tuple(jnp.tanh(hidden) for hidden, _ in levels)
     inp = tuple(nn.relu(context) for _, context in levels)
     module.sow("intermediates", "net", net)
     if mode == "gate_biases":
         module.sow("intermediates", "inp", inp)
+        gates = GATE_BIASES[cell]
         biases = []
         for level, context in enumerate(inp[:n_gru_layers]):
             channels = context.shape[-1]
-            zqr = conv(3 * channels, kernel_size=3, dtype=dtype, name=f"context_zqr_convs_{level}")(context)
-            biases.append(tuple(jnp.split(zqr, 3, axis=-1)))
-        for index, gate in enumerate(("cz", "cr", "cq")):
+            terms = conv(len(gates) * channels, kernel_size=3, dtype=dtype, name=f"{GATE_BIAS_CONVS[cell]}_{level}")(context)
+            biases.append(tuple(jnp.split(terms, len(gates), axis=-1)))
+        for index, gate in enumerate(gates):
             module.sow("intermediates", gate, tuple(b[index] for b in biases))
         return net, RecurrentContext(gate_biases=tuple(biases))
     if mode == "concat":

@@ -198,7 +198,8 @@ class BasicConv(nn.Module):
     ``BasicConv_IN``). Submodules are named as the official ``conv`` and ``bn``.
 
     ``norm``: "batch" (BatchNorm2d frozen, BatchNorm3d trained as the official
-    training does), "instance" or "none"; ``ndim`` 2 or 3.
+    training does), "instance" or "none"; ``ndim`` 2 or 3; ``negative_slope`` 0 is a
+    ReLU (DLNR's ``BasicConv``).
     """
 
     features: int
@@ -209,17 +210,19 @@ class BasicConv(nn.Module):
     deconv: bool = False
     ndim: int = 2
     activation: bool = True
+    dilation: int = 1
+    negative_slope: float = LEAKY_SLOPE
     dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         if self.norm not in NORMS:
             raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
-        make = conv_transpose if self.deconv else conv
-        x = make(
-            self.features, kernel_size=self.kernel_size, stride=self.stride, padding=self.padding,
-            use_bias=False, ndim=self.ndim, dtype=self.dtype, name="conv",
-        )(x)
+        options = dict(kernel_size=self.kernel_size, stride=self.stride, padding=self.padding, use_bias=False, ndim=self.ndim)
+        if self.deconv:
+            x = conv_transpose(self.features, **options, dtype=self.dtype, name="conv")(x)
+        else:
+            x = conv(self.features, **options, dilation=self.dilation, dtype=self.dtype, name="conv")(x)
         if self.norm == "instance":
             x = instance_norm(x)
         elif self.norm == "batch" and self.ndim == 3:
@@ -227,7 +230,7 @@ class BasicConv(nn.Module):
         elif self.norm == "batch":
             x = frozen_batch_norm(dtype=self.dtype, name="bn")(x)
         if self.activation:
-            x = nn.leaky_relu(x, LEAKY_SLOPE)
+            x = nn.leaky_relu(x, self.negative_slope)
         return x
 
 

@@ -27,6 +27,8 @@ def conv(
     stride: int | Sequence[int] = 1,
     padding: int | Sequence[int] | None = None,
     use_bias: bool = True,
+    groups: int = 1,
+    dilation: int = 1,
     ndim: int = 2,
     dtype: Dtype = jnp.float32,
     name: str | None = None,
@@ -34,8 +36,9 @@ def conv(
     """``nn.Conv2d`` / ``nn.Conv3d`` with PyTorch's symmetric zero padding.
 
     ``kernel_size``, ``stride`` and ``padding`` take one int for every spatial axis
-    or one value per axis; ``padding=None`` means ``kernel_size // 2``. Parameters are
-    float32; ``dtype`` is the compute dtype. Built inside a parent's ``@nn.compact``.
+    or one value per axis; ``padding=None`` means ``kernel_size // 2``; ``groups`` and
+    ``dilation`` as PyTorch's (``groups=C`` is a depthwise conv). Parameters are float32; ``dtype`` is
+    the compute dtype. Built inside a parent's ``@nn.compact``.
     """
     kernel = _per_axis(kernel_size, ndim)
     pad = tuple(k // 2 for k in kernel) if padding is None else _per_axis(padding, ndim)
@@ -45,6 +48,8 @@ def conv(
         strides=_per_axis(stride, ndim),
         padding=[(p, p) for p in pad],
         use_bias=use_bias,
+        feature_group_count=groups,
+        kernel_dilation=_per_axis(dilation, ndim),
         dtype=dtype,
         param_dtype=jnp.float32,
         name=name,

@@ -99,4 +99,4 @@ def prepare_stereo_pair(
     if iters < 1:
         raise ValueError(f"iters must be at least 1, got {iters}")
     real = jnp.promote_types(dtype, jnp.float32)
-    return tuple((2 * (image.astype(real) / 255.0) - 1.0).astype(dtype) for image in (image1, image2))
+    return tuple((2 * (jnp.asarray(image, real) / 255.0) - 1.0).astype(dtype) for image in (image1, image2))

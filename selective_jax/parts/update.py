@@ -9,6 +9,9 @@ finest level the motion features (looked-up cost and current disparity) take the
 of the pooled finer state. The finest hidden state then gives the disparity residual
 (:class:`DispHead`) and the upsampling mask: RAFT's convex weights (x0.25, as the
 official code, to balance gradients) or IGEV's 32 mask features.
+
+A level's state is its hidden state, or ``(cell, hidden)`` for LSTM units that carry
+their cell state (see :class:`~selective_jax.parts.cells.ConvLSTM`).
 """
 
 from __future__ import annotations
@@ -70,6 +73,11 @@ class DispHead(nn.Module):
         return conv(self.features, kernel_size=3, dtype=self.dtype, name="conv2")(x)
 
 
+def hidden_of(state) -> jax.Array:
+    """The hidden state of a level's state (``h`` or ``(c, h)``)."""
+    return state[1] if isinstance(state, tuple) else state
+
+
 def pool2x(x: jax.Array) -> jax.Array:
     """Downsampling between levels: 3x3 average pool, stride 2, padding 1."""
     return avg_pool(x, 3, 2, 1)
@@ -118,8 +126,9 @@ class MultiLevelUpdateBlock(nn.Module):
     """One refinement step over the levels (official ``BasicMultiUpdateBlock`` and
     ``BasicSelectiveMultiUpdateBlock`` of every network).
 
-    Returns the new hidden states (finest first), the upsampling mask (scaled) and the
-    residual at the finest level (``displacement_channels`` channels).
+    Returns the new states (finest first), the upsampling mask (scaled) and the
+    residual at the finest level (``displacement_channels`` channels). LSTM units sow
+    each level's returned ``cell<level>`` and ``hidden<level>``.
     """
 
     spec: UpdateBlockSpec
@@ -139,7 +148,12 @@ class MultiLevelUpdateBlock(nn.Module):
         net = list(net)
 
         def coarser(level: int) -> list[jax.Array]:
-            return [resize_like(net[level + 1], net[level])] if level + 1 < n_levels else []
+            if level + 1 == n_levels:
+                return []
+            return [resize_like(hidden_of(net[level + 1]), hidden_of(net[level]))]
+
+        def finer(level: int) -> jax.Array:
+            return pool2x(hidden_of(net[level - 1]))
 
         def update(level: int, *inputs: jax.Array) -> None:
             own = [context.inp[level]] if context.inp is not None else []
@@ -148,21 +162,26 @@ class MultiLevelUpdateBlock(nn.Module):
                 side = None if context.attention is None else context.attention[level]
             else:
                 side = None if context.gate_biases is None else context.gate_biases[level]
-            net[level] = units[level](net[level], x, side)
+            state = units[level](net[level], x, side)
+            if isinstance(state, tuple):
+                self.sow("intermediates", f"cell{level}", state[0])
+                self.sow("intermediates", f"hidden{level}", state[1])
+                state = state if cfg.carry_cell_state else state[1]
+            net[level] = state
 
         *pre_passes, full_pass = level_schedule(n_levels, cfg.update_lone_level, cfg.slow_fast_gru)
         for levels in pre_passes:
             for level in levels:
-                update(level, pool2x(net[level - 1]), *coarser(level))
+                update(level, finer(level), *coarser(level))
         for level in full_pass:
             if level:
-                update(level, pool2x(net[level - 1]), *coarser(level))
+                update(level, finer(level), *coarser(level))
         # The official blocks encode the motion even where no unit takes it (one level, Selective).
         motion = MotionEncoder(self.spec.displacement_channels, self.dtype, name="encoder")(disp, cost)
         if 0 in full_pass:
             update(0, motion, *coarser(0))
 
-        finest = net[0]
+        finest = hidden_of(net[0])
         delta = DispHead(self.spec.displacement_channels, dtype=self.dtype, name="disp_head")(finest)
         if self.spec.mask == "convex":
             mask = nn.relu(conv(CONVEX_MASK_HIDDEN, kernel_size=3, dtype=self.dtype, name="mask_0")(finest))

@@ -4,7 +4,8 @@ L = sum_i gamma^(N - i) |d_i - d_gt|_1 over valid pixels, with gamma = 0.9 adjus
 0.9 ** (15 / (N - 1)) so that the weighting is the same for any iteration count.
 Pixels count where ``valid >= 0.5`` and |d_gt| < max_disp; each term is the mean over
 those pixels of the whole batch (pooled), as the official ``i_loss[valid].mean()``.
-Selective-IGEV adds a smooth L1 term on its initial disparity.
+Selective-IGEV adds a smooth L1 term on its initial disparity; DLNR's refined
+prediction, where its refinement fired, is one more prediction (N + 1 terms).
 """
 
 from __future__ import annotations
@@ -43,10 +44,16 @@ def sequence_loss(
     valid: jax.Array,
     *,
     init_disp: jax.Array | None = None,
+    final_disp: jax.Array | None = None,
+    refinement_fired: jax.Array | None = None,
     gamma: float = 0.9,
     max_disp: float = 192.0,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """disp_preds (N, B, H, W), disp_gt and valid (B, H, W), init_disp (B, H, W) or None.
+
+    ``final_disp`` (B, H, W) with the boolean ``refinement_fired``: the official DLNR
+    forward returns it as an N + 1-th prediction only where its refinement ran; the
+    loss and the metrics are then those of the N + 1 predictions.
 
     Returns the loss and the official metrics of the last prediction: ``epe`` and the
     fractions of pixels with error under 1, 3 and 5 px.
@@ -61,10 +68,17 @@ def sequence_loss(
     loss_dtype = jnp.promote_types(disp_preds.dtype, jnp.float32)
     disp_preds = disp_preds.astype(loss_dtype)
     per_iteration = jax.vmap(lambda pred: _masked_mean(jnp.abs(pred - disp_gt), mask))(disp_preds)
-    loss = jnp.sum(iteration_weights(disp_preds.shape[0], gamma) * per_iteration)
+    n = disp_preds.shape[0]
+    loss = jnp.sum(iteration_weights(n, gamma) * per_iteration)
+    last = disp_preds[-1]
+    if final_disp is not None:
+        final_disp = final_disp.astype(loss_dtype)
+        with_final = jnp.append(per_iteration, _masked_mean(jnp.abs(final_disp - disp_gt), mask))
+        loss = jnp.where(refinement_fired, jnp.sum(iteration_weights(n + 1, gamma) * with_final), loss)
+        last = jnp.where(refinement_fired, final_disp, last)
     if init_disp is not None:
         loss = loss + _masked_mean(smooth_l1(init_disp.astype(loss_dtype) - disp_gt), mask)
-    epe = jnp.abs(disp_preds[-1] - disp_gt)
+    epe = jnp.abs(last - disp_gt)
     metrics = {
         "epe": _masked_mean(epe, mask),
         "1px": _masked_mean((epe < 1).astype(jnp.float32), mask),

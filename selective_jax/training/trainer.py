@@ -138,8 +138,8 @@ def train_step(
             mutable=["batch_stats"],
         )
         loss, metrics = sequence_loss(
-            out["disp_preds"], batch["disp"], batch["valid"],
-            init_disp=out.get("init_disp"), max_disp=max_disp,
+            out["disp_preds"], batch["disp"], batch["valid"], init_disp=out.get("init_disp"),
+            final_disp=out.get("final_disp"), refinement_fired=out.get("refinement_fired"), max_disp=max_disp,
         )
         return loss, (metrics, updates.get("batch_stats", state.batch_stats))
 
