@@ -101,14 +101,21 @@ def test_shards_split_the_records():
     assert sorted(shards[0] + shards[1]) == list(range(10))
 
 
-def test_worker_processes_give_the_same_samples():
-    # Each grain worker batches the records it reads, so batches group differently across
-    # worker counts, but the first 4 batches of both hold the same 8 augmented samples.
-    def rows(iterator):
-        batches = [next(iterator) for _ in range(4)]
-        return sorted(b["left"][i].tobytes() + b["disp"][i].tobytes() for b in batches for i in range(2))
+def test_worker_processes_give_the_same_batches():
+    in_process, workers = _iterator(worker_count=0), _iterator(worker_count=2)
+    for _ in range(4):
+        assert _equal(next(in_process), next(workers))
 
-    assert rows(_iterator(worker_count=0)) == rows(_iterator(worker_count=2))
+
+def test_shards_side_by_side_are_the_unsharded_batches():
+    """Two processes with 2 rows each read the 4-row batches of one process, each only its half
+    (GlobalBatchSampler): a multi-host run trains on the data of a one-host run."""
+    whole = _iterator(IndexedSource(24), batch_size=4, crop_size=None, augment=None)
+    shards = [_iterator(IndexedSource(24), batch_size=2, crop_size=None, augment=None, shard_index=i, shard_count=2)
+              for i in range(2)]
+    for _ in range(8):  # two epochs
+        halves = [next(shard)["left"][:, 0, 0, 0] for shard in shards]
+        np.testing.assert_array_equal(np.concatenate(halves), next(whole)["left"][:, 0, 0, 0])
 
 
 def test_auto_uses_each_samples_augmentor():
