@@ -25,7 +25,9 @@ image (its path relative to the folder all left images share, without the suffix
 ``color/NAME.png`` (colour map with a legend), ``npy/NAME.npy`` (float32),
 ``pfm/NAME.pfm`` (Middlebury / ETH3D submission format), ``kitti/NAME.png`` (16-bit,
 disparity x 256: KITTI submission format) and ``attention/NAME.gru04.png`` etc. (the CSA
-attention map of each GRU level, finest first; paper Figs. 6 and 7).
+attention map of each GRU level, finest first; paper Figs. 6 and 7). Two left images that
+would share a name (``a.png`` and ``a.jpg``) are refused, and so are outputs that exist
+already, unless ``--overwrite``; every file is written atomically.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ import argparse
 import contextlib
 import dataclasses
 import glob
+import io
+import math
 import os
 import sys
 from pathlib import Path
@@ -44,7 +48,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from selective_jax import metrics, visualize
+from selective_jax import files, metrics, visualize
 from selective_jax.convert import convert_state_dict, save_checkpoint
 from selective_jax.data import frame_io
 from selective_jax.errors import DatasetError, UserError
@@ -79,16 +83,19 @@ class Predictor:
     once per padded batch shape and reused.
 
     ``attention=True`` also returns the CSA attention maps (the model's
-    ``intermediates/att``), upsampled bilinearly to the image size.
+    ``intermediates/att``), upsampled bilinearly to the image size. ``max_disp``: the
+    range asked for (``--max-disp``), refused for images narrower than it.
     """
 
-    def __init__(self, spec: ModelSpec, config: Any, variables: Any, iters: int = 32, attention: bool = False):
+    def __init__(self, spec: ModelSpec, config: Any, variables: Any, iters: int = 32, attention: bool = False,
+                 max_disp: int | None = None):
         if iters < 1:
             raise PredictError(f"--iters must be at least 1, got {iters}")
         self.spec = spec
         self.config = config
         self.iters = iters
         self.attention = attention
+        self.max_disp = max_disp
         self.forward = Forward(spec, config, iters, attention)
         self.multiple = self.forward.multiple
         self._variables = jax.device_put(variables)
@@ -111,6 +118,14 @@ class Predictor:
         Returns the disparity (B, H, W) and the attention maps at their own resolution
         (B, H / 4, W / 4) etc. (empty without ``attention``).
         """
+        width = left.shape[-2]
+        if self.max_disp is not None and self.max_disp > width:
+            # The cost volume, and its compilation time, grow with the range: a huge one
+            # never finishes compiling or exhausts the memory.
+            raise PredictError(
+                f"--max-disp {self.max_disp} exceeds the width of the images ({width} px, padded): a disparity "
+                f"cannot be larger than the image; give at most {width}"
+            )
         try:
             result = self.forward(self._variables, left, right)
         except UserError as error:
@@ -164,14 +179,17 @@ def load_predictor(
     its keys unless ``model`` says it).
 
     ``precision`` sets the config's compute dtype (the weights stay float32);
-    ``max_disp`` sets the config's ``max_disp`` where the model has one (the IGEV family)."""
+    ``max_disp`` sets the config's ``max_disp`` where the model has one (the IGEV family),
+    at most the images' width."""
     try:
         loaded = load_model(checkpoint, model)
         overrides: dict[str, Any] = {"dtype": precision}
         if max_disp is not None and hasattr(loaded.config, "max_disp"):
             overrides["max_disp"] = max_disp
+        else:
+            max_disp = None
         config = dataclasses.replace(loaded.config, **overrides)
-        return Predictor(loaded.spec, config, loaded.variables, iters=iters, attention=attention)
+        return Predictor(loaded.spec, config, loaded.variables, iters=iters, attention=attention, max_disp=max_disp)
     except PredictError:
         raise
     except UserError as error:
@@ -200,7 +218,10 @@ def read_image(path: str) -> np.ndarray:
     if not os.path.isfile(path):
         raise PredictError(f"{path}: no such file; check the path")
     with _quiet_opencv():
-        image = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_UNCHANGED)
+        try:
+            image = frame_io.decode_image(Path(path).read_bytes(), cv2.IMREAD_UNCHANGED, path)
+        except DatasetError as error:
+            raise PredictError(str(error)) from None
     if image is None:
         raise PredictError(f"{path}: cannot be decoded as an image (corrupt, truncated or not an image); give a PNG or JPEG")
     return check_rgb(image, path, bgr=True)
@@ -302,10 +323,21 @@ class StereoPair:
 
 
 def _output_names(paths: Sequence[str]) -> list[str]:
-    """Paths relative to the folder they all share, without suffixes, as output names."""
+    """Paths relative to the folder they all share, without suffixes, as output names;
+    two paths with one name (``a.png``, ``a.jpg``) are refused: one's outputs would
+    replace the other's."""
     absolute = [os.path.abspath(p) for p in paths]
     common = os.path.commonpath([os.path.dirname(p) for p in absolute])
-    return [Path(os.path.relpath(p, common)).with_suffix("").as_posix() for p in absolute]
+    names = [Path(os.path.relpath(p, common)).with_suffix("").as_posix() for p in absolute]
+    first: dict[str, str] = {}
+    for path, name in zip(paths, names):
+        if name in first:
+            raise PredictError(
+                f"--left {first[name]} and {path} would both write outputs named {name!r}: rename one, "
+                "or predict them in separate runs with separate --output-dir"
+            )
+        first[name] = path
+    return names
 
 
 def _unpaired(flag_a: str, a: list[str], flag_b: str, b: list[str]) -> PredictError:
@@ -418,8 +450,16 @@ def write_kitti_png(path: str | Path, disparity: np.ndarray) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     scaled = np.clip(np.round(np.asarray(disparity, np.float64) * KITTI_SCALE), 0, np.iinfo(np.uint16).max)
-    if not cv2.imwrite(str(path), scaled.astype(np.uint16)):
-        raise PredictError(f"{path}: could not write the PNG; check --output-dir")
+    ok, encoded = cv2.imencode(".png", scaled.astype(np.uint16))
+    if not ok:
+        raise PredictError(f"{path}: could not encode the PNG")
+    files.write_bytes(path, encoded.tobytes())
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()
 
 
 def level_names(predictor: Predictor) -> list[str]:
@@ -427,6 +467,13 @@ def level_names(predictor: Predictor) -> list[str]:
     downsampling factor."""
     finest = 2 ** predictor.config.n_downsample
     return [f"gru{finest * 2**level:02d}" for level in range(predictor.attention_levels)]
+
+
+def output_paths(name: str, output_dir: str | Path, kinds: Sequence[str], levels: Sequence[str] = ()) -> dict[str, list[Path]]:
+    """Where each kind of output of the pair ``name`` goes (attention: a file per level)."""
+    suffixes = {"color": [".png"], "npy": [".npy"], "pfm": [".pfm"], "kitti": [".png"],
+                "attention": [f".{level}.png" for level in levels]}
+    return {kind: [Path(output_dir) / kind / f"{name}{suffix}" for suffix in suffixes[kind]] for kind in kinds}
 
 
 def write_outputs(
@@ -437,42 +484,52 @@ def write_outputs(
     legend: bool = True,
     levels: Sequence[str] = (),
 ) -> list[Path]:
-    """Write the pair's chosen outputs; returns their paths."""
-    output_dir = Path(output_dir)
+    """Write the pair's chosen outputs (each atomically); returns their paths."""
     name = result.pair.name
     disparity = result.prediction.disparity
+    paths = output_paths(name, output_dir, kinds, levels)
     written: list[Path] = []
 
-    def target(kind: str, suffix: str) -> Path:
-        path = output_dir / kind / f"{name}{suffix}"
+    def target(kind: str, index: int = 0) -> Path:
+        path = paths[kind][index]
+        written.append(path)  # first: a failing mkdir is reported with its path
         path.parent.mkdir(parents=True, exist_ok=True)
-        written.append(path)
         return path
 
     try:
         if "color" in kinds:
-            visualize.write_png(target("color", ".png"), visualize.disparity_picture(disparity, color_range, legend))
+            visualize.write_png(target("color"), visualize.disparity_picture(disparity, color_range, legend))
         if "npy" in kinds:
-            np.save(target("npy", ".npy"), disparity.astype(np.float32))
+            files.write_bytes(target("npy"), _npy_bytes(disparity.astype(np.float32)))
         if "pfm" in kinds:
-            frame_io.write_pfm(str(target("pfm", ".pfm")), disparity)
+            frame_io.write_pfm(str(target("pfm")), disparity)
         if "kitti" in kinds:
-            write_kitti_png(target("kitti", ".png"), disparity)
+            write_kitti_png(target("kitti"), disparity)
         if "attention" in kinds:
-            for level, attention in zip(levels, result.prediction.attention):
-                visualize.write_png(target("attention", f".{level}.png"), visualize.attention_picture(attention, legend))
+            for index, attention in enumerate(result.prediction.attention[: len(levels)]):
+                visualize.write_png(target("attention", index), visualize.attention_picture(attention, legend))
     except ValueError as error:  # a picture too small for its legend
         raise PredictError(f"{name}: {error}; pass --no-legend") from None
     except OSError as error:
-        raise PredictError(f"{written[-1]}: {error}; check --output-dir") from None
+        raise PredictError(f"{files.write_problem(written[-1], error)} (--output-dir)") from None
     return written
 
 
-def format_metrics(name: str, values: dict[str, float]) -> str:
-    return (
+def existing_outputs(pairs: Sequence[StereoPair], output_dir: str | Path, kinds: Sequence[str],
+                     levels: Sequence[str]) -> list[Path]:
+    """The outputs of ``pairs`` that exist already (checked before predicting)."""
+    return [path for pair in pairs for paths in output_paths(pair.name, output_dir, kinds, levels).values()
+            for path in paths if path.exists()]
+
+
+def format_metrics(name: str, values: dict[str, float], non_finite: int = 0) -> str:
+    """One pair's metrics (or their mean); ``non_finite``: its valid pixels predicted NaN
+    or inf, which every metric counts as errors of inf px."""
+    line = (
         f"{name}: EPE {values['epe']:.3f} px, D1 (>3 px) {100 * values['d1']:.2f}%, "
         f"bad-1 {100 * values['bad1']:.2f}%, bad-2 {100 * values['bad2']:.2f}%"
     )
+    return line + (f"; {non_finite} valid pixels predicted NaN or inf, each counted as an error" if non_finite else "")
 
 
 def make_demo_checkpoint(path: str | Path, model: str = "selective_raft") -> Path:
@@ -487,7 +544,8 @@ def make_demo_checkpoint(path: str | Path, model: str = "selective_raft") -> Pat
         fixture = Fixture.load(fixture_path)
         config = spec.config_from_official(fixture.meta["arch"])
         try:
-            variables = convert_state_dict(fixture_state_dict(fixture.manifest, fixture.meta["seed"]), spec, config)
+            state_dict = fixture_state_dict(fixture.manifest, fixture.meta["seed"], fixture.meta.get("param_gain"))
+            variables = convert_state_dict(state_dict, spec, config)
         except UserError as error:
             raise PredictError(f"{fixture_path}: {error}") from None
     else:
@@ -535,6 +593,8 @@ def build_parser() -> argparse.ArgumentParser:
     output.add_argument("--color-range", nargs=2, type=float, metavar=("MIN", "MAX"),
                         help="fixed colour range in px so that maps compare (default: each map's own range, shown by its legend)")
     output.add_argument("--no-legend", action="store_true", help="pictures without the colour bar")
+    output.add_argument("--overwrite", action="store_true",
+                        help="replace outputs that exist already (refused by default, before predicting)")
     parser.add_argument("--make-demo-checkpoint", metavar="PATH",
                         help="write a RANDOM-weighted checkpoint for --model (the test fixture's parameters, not a trained "
                              "model) to try the command without the official weights, and exit")
@@ -549,8 +609,12 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise PredictError("--example predicts its own pair: leave out --left, --right and --gt")
     if not args.example and not (args.left and args.right):
         raise PredictError("give --left and --right image files or globs, or --example motorcycle")
+    if args.color_range and not all(math.isfinite(value) for value in args.color_range):
+        raise PredictError(f"--color-range MIN MAX must be finite numbers of px, got {args.color_range}")
     if args.color_range and not args.color_range[1] > args.color_range[0]:
         raise PredictError(f"--color-range MIN MAX needs MAX > MIN, got {args.color_range}")
+    if Path(args.output_dir).exists() and not Path(args.output_dir).is_dir():
+        raise PredictError(f"--output-dir {args.output_dir} is a file: give a folder (it is created if missing)")
     if args.max_disp is not None and args.max_disp <= 0:
         raise PredictError(f"--max-disp must be positive, got {args.max_disp}")
 
@@ -572,24 +636,32 @@ def main(argv: list[str] | None = None) -> int:
         color_range = tuple(args.color_range) if args.color_range else (
             (0.0, float(args.max_disp)) if args.max_disp else None
         )
+        levels = level_names(predictor)
+        existing = existing_outputs(pairs, args.output_dir, args.outputs, levels)
+        if existing and not args.overwrite:
+            raise PredictError(
+                f"{len(existing)} output file{'s' * (len(existing) != 1)} exist already, e.g. {existing[0]}: "
+                "pass --overwrite to replace them, or choose another --output-dir"
+            )
         print(f"{predictor.spec.name}, {args.iters} iterations, {args.precision}: "
               f"{len(pairs)} pair{'s' * (len(pairs) != 1)} -> {args.output_dir}")
-        levels = level_names(predictor)
-        scores = []
+        scores, non_finite = [], []
         for result in predict_pairs(predictor, pairs, args.batch_size):
             write_outputs(result, args.output_dir, args.outputs, color_range, not args.no_legend, levels)
             if result.ground_truth is not None:
                 values = metrics.pair_metrics(result.prediction.disparity, *result.ground_truth)
                 scores.append(values)
-                tqdm.write(format_metrics(result.pair.name, values), file=sys.stdout)
+                non_finite.append(metrics.non_finite(result.prediction.disparity, result.ground_truth[1]))
+                tqdm.write(format_metrics(result.pair.name, values, non_finite[-1]), file=sys.stdout)
     except UserError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     if len(scores) > 1:
         mean = {key: float(np.mean([s[key] for s in scores])) for key in scores[0]}
-        print(format_metrics(f"mean of {len(scores)} pairs", mean))
+        print(format_metrics(f"mean of {len(scores)} pairs", mean, sum(non_finite)))
     folders = ", ".join(str(Path(args.output_dir) / kind) + "/" for kind in args.outputs)
-    print(f"wrote {len(pairs)} pair{'s' * (len(pairs) != 1)} to {folders}")
+    replaced = f" (replaced {len(existing)} existing file{'s' * (len(existing) != 1)})" if existing else ""
+    print(f"wrote {len(pairs)} pair{'s' * (len(pairs) != 1)} to {folders}{replaced}")
     return 0
 
 

@@ -41,11 +41,10 @@ def group_correlation_volume(left: jax.Array, right: jax.Array, num_disparities:
     right = right.astype(real).reshape(shape)
     planes = []
     for d in range(num_disparities):
-        if d >= width:
-            planes.append(jnp.zeros((batch, height, width, groups), real))
-            continue
-        plane = jnp.mean(left[:, :, d:] * right[:, :, : width - d], axis=-1)
-        planes.append(jnp.pad(plane, ((0, 0), (0, 0), (d, 0), (0, 0))))
+        # right(x - d), zero where x < d; written without comparing d with the width, so
+        # that the width may be symbolic (jax.export)
+        shifted = jnp.pad(right, ((0, 0), (0, 0), (d, 0), (0, 0), (0, 0)))[:, :, :width]
+        planes.append(jnp.mean(left * shifted, axis=-1))
     return jnp.stack(planes, axis=1)
 
 
