@@ -17,7 +17,13 @@ from selective_jax.models import official
 from selective_jax.models.config import RAFTConfig
 from selective_jax.models.raft import RAFTStereo
 from selective_jax.models.registry import get_model_spec
-from selective_jax.parts.correlation import correlation_pyramid, correlation_volume, lookup_pyramid
+from selective_jax.parts.correlation import (
+    MatchPyramid,
+    OnTheFlyMatches,
+    correlation_pyramid,
+    correlation_volume,
+    lookup_pyramid,
+)
 from tests.test_eval import random_variables
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_raft.json"
@@ -127,6 +133,23 @@ def test_disp_init_is_where_the_first_lookup_happens(tiny_variables):
     np.testing.assert_allclose(inter["refinement"]["lookup"][0][0], expected, rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="disp_init must have shape"):
         model.apply(variables, image1, image2, iters=1, disp_init=jnp.zeros((1, 4, 4)))
+
+
+def test_on_the_fly_lookups_equal_the_stored_pyramid():
+    """RAFT-Stereo's ``alt`` correlation: the same taps without the volume, at every level
+    (an odd width at 1/2 and 1/4 drops its last column, as the pooling does), inside and
+    outside the row."""
+    rng = np.random.default_rng(0)
+    fmap1, fmap2 = (jnp.asarray(rng.standard_normal((2, 6, 37, 32)), jnp.float32) for _ in range(2))
+    coords0 = jnp.broadcast_to(jnp.arange(37, dtype=jnp.float32), (2, 6, 37))
+    coords1 = coords0 - jnp.asarray(rng.uniform(-3, 30, (2, 6, 37)), jnp.float32)
+    stored = MatchPyramid(correlation_pyramid(correlation_volume(fmap1, fmap2), 3), coords0).lookup(coords1, 4)
+    on_the_fly = OnTheFlyMatches.build(fmap1, fmap2, 3, coords0).lookup(coords1, 4)
+    assert on_the_fly.shape == stored.shape == (2, 6, 37, 27)
+    np.testing.assert_allclose(on_the_fly, stored, atol=2e-6)
+    spec = get_model_spec("raft_stereo")
+    assert spec.config_from_official({"corr_implementation": "alt_cuda"}).corr_implementation == "alt"
+    assert spec.config_from_official({"corr_implementation": "reg_cuda"}).corr_implementation == "reg"
 
 
 @pytest.mark.parametrize(

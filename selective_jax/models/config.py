@@ -57,6 +57,7 @@ FUSIONS = ("attention", "contrary", "sum")
 CONTEXT_NORMS = ("batch", "instance", "group", "none")
 ENCODERS = ("residual", "transformer")
 FINAL_REFINEMENTS = ("none", "normalization")
+CORR_IMPLEMENTATIONS = ("reg", "alt")
 
 
 def compute_dtype(name: str):
@@ -202,6 +203,9 @@ class RAFTConfig(IterativeConfig):
         (context_norm, shared_backbone, encoder_dims, context_levels) do not apply.
       transformer_width, transformer_blocks: the transformer's embedding width and
         blocks per level (official 64 and (4, 6, 6, 8)); narrower ones are for tests.
+      corr_implementation: "reg", the stored all-pairs pyramid, or "alt": the same lookups
+        computed on the fly from the features (RAFT-Stereo's ``alt``), O(H W C) memory
+        instead of O(H W^2), for full-resolution images.
       final_refinement: "none", or "normalization": DLNR's normalization refinement of
         the last prediction, run as released only when the whole batch's final
         prediction is positive (``parts.normalization_refinement``).
@@ -220,6 +224,7 @@ class RAFTConfig(IterativeConfig):
     transformer_width: int = 64
     transformer_blocks: tuple[int, int, int, int] = (4, 6, 6, 8)
     final_refinement: str = "none"
+    corr_implementation: str = "reg"
 
     def __post_init__(self):
         object.__setattr__(self, "encoder_dims", tuple(self.encoder_dims))
@@ -227,6 +232,7 @@ class RAFTConfig(IterativeConfig):
         super().__post_init__()
         _choice(self, "encoder", ENCODERS)
         _choice(self, "final_refinement", FINAL_REFINEMENTS)
+        _choice(self, "corr_implementation", CORR_IMPLEMENTATIONS)
         if self.encoder == "transformer":
             self._check_transformer_encoder()
         if len(self.encoder_dims) != 3:

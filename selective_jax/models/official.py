@@ -32,7 +32,8 @@ IGEV_ARGS = ("hidden_dims", "n_downsample", "n_gru_layers", "corr_levels", "corr
 # DLNR's train_stereo.py also has --shared_backbone and --slow_fast_gru; its model reads neither.
 DLNR_ARGS = ("hidden_dims", "n_downsample", "n_gru_layers", "corr_levels", "corr_radius", "corr_implementation")
 # RAFT-Stereo's correlation implementations: all compute the same lookup ("alt" on the fly,
-# "*_cuda" as CUDA kernels), so each maps onto the port's one implementation.
+# "*_cuda" as CUDA kernels); "alt*" maps onto the port's on-the-fly lookup, the others onto
+# its stored pyramid.
 CORR_IMPLEMENTATIONS = ("reg", "alt", "reg_cuda", "alt_cuda")
 
 
@@ -42,6 +43,8 @@ def config_fields(arch: Mapping[str, Any], names: tuple[str, ...], family: str) 
     implementation = fields.pop("corr_implementation", "reg")
     if implementation not in CORR_IMPLEMENTATIONS:
         raise ConfigError(f"corr_implementation must be one of {', '.join(CORR_IMPLEMENTATIONS)}, got {implementation!r}")
+    if implementation.startswith("alt"):
+        fields["corr_implementation"] = "alt"
     if family == "raft" and "hidden_dims" in fields:
         dims = [int(d) for d in fields.pop("hidden_dims")]
         if len(set(dims)) != 1:

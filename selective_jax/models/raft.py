@@ -55,7 +55,7 @@ import jax.numpy as jnp
 
 from selective_jax.models.config import RAFTConfig, compute_dtype
 from selective_jax.parts.context import hidden_and_context
-from selective_jax.parts.correlation import MatchPyramid, correlation_pyramid, correlation_volume
+from selective_jax.parts.correlation import MatchPyramid, OnTheFlyMatches, correlation_pyramid, correlation_volume
 from selective_jax.parts.encoders import ContextEncoder, FeatureEncoder, ResidualBlock
 from selective_jax.parts.layers import conv
 from selective_jax.parts.normalization_refinement import NormalizationRefinement
@@ -171,7 +171,10 @@ class RAFTStereo(nn.Module):
                     f"disp_init must have shape {(batch, height, width)}, got {disp_init.shape}"
                 )
             coords1 = coords0 - disp_init.astype(real)
-        volume = MatchPyramid(correlation_pyramid(correlation_volume(fmap1, fmap2), cfg.corr_levels), coords0)
+        if cfg.corr_implementation == "alt":
+            volume = OnTheFlyMatches.build(fmap1, fmap2, cfg.corr_levels, coords0)
+        else:
+            volume = MatchPyramid(correlation_pyramid(correlation_volume(fmap1, fmap2), cfg.corr_levels), coords0)
 
         factor = cfg.downsample_factor
         block = UpdateBlockSpec(cfg, "convex", upsample_factor=factor, displacement_channels=cfg.motion_channels)

@@ -6,6 +6,13 @@ axis (kernel 2, stride 2, as ``F.avg_pool2d(corr, [1, 2], stride=[1, 2])``), and
 the lookup takes 2r+1 taps around the current match at every level with linear
 interpolation and zeros outside the row, which is what the official
 ``grid_sample(..., align_corners=True)`` on a one-row image computes.
+
+:class:`OnTheFlyMatches` computes the same looked-up values without storing the volume
+(RAFT-Stereo's ``alt`` correlation): the correlation is linear in the right features, so
+pooling the volume along its last axis is correlating with right features pooled along
+the width, and each tap is a dot product with the right features sampled at the match.
+Memory falls from O(H W^2) to O(H W C); each iteration computes 2r+2 dot products of
+C channels per level and pixel instead of gathering them.
 """
 
 from __future__ import annotations
@@ -85,6 +92,65 @@ class MatchPyramid(NamedTuple):
 
     def lookup(self, coords1: jax.Array, radius: int) -> jax.Array:
         return lookup_pyramid(self.levels, coords1, radius)
+
+    def displacement(self, coords1: jax.Array) -> jax.Array:
+        return coords1 - self.coords0
+
+
+def pool_width(features: jax.Array) -> jax.Array:
+    """Average pairs of columns of NHWC features, dropping an odd last one (the
+    official ``F.avg_pool2d(fmap2, [1, 2], stride=[1, 2])``)."""
+    width = features.shape[2] // 2
+    if width == 0:
+        raise ValueError("the correlation pyramid ran out of width: use fewer corr_levels or wider images")
+    return features[:, :, : 2 * width].reshape(*features.shape[:2], width, 2, features.shape[3]).mean(axis=3)
+
+
+def _sample_dot(fmap1: jax.Array, fmap2: jax.Array, index: jax.Array) -> jax.Array:
+    """fmap1 (B, H, W, C) dotted with fmap2's column ``index`` (B, H, W) of the same row,
+    zero for columns outside the row."""
+    length = fmap2.shape[2]
+    inside = (index >= 0) & (index < length)
+    gathered = jnp.take_along_axis(fmap2, jnp.clip(index, 0, length - 1)[..., None], axis=2)
+    return jnp.where(inside, jnp.einsum("bhwc,bhwc->bhw", fmap1, gathered, precision=jax.lax.Precision.HIGHEST), 0.0)
+
+
+def _neighbour_dots(fmap1: jax.Array, fmap2: jax.Array, first: jax.Array, count: int) -> jax.Array:
+    """(B, H, W, count): dot products with columns ``first``, ``first + 1``, ...; a map
+    over the neighbours keeps one gathered feature map alive at a time."""
+    dots = jax.lax.map(lambda k: _sample_dot(fmap1, fmap2, first + k), jnp.arange(count, dtype=jnp.int32))
+    return jnp.moveaxis(dots, 0, -1)
+
+
+class OnTheFlyMatches(NamedTuple):
+    """:class:`MatchPyramid`'s lookups computed on the fly from the features (RAFT-Stereo's
+    ``corr_implementation alt``; module docstring): ``fmap1`` and the right features
+    pooled per level, float32, the match coordinate as state."""
+
+    fmap1: jax.Array  # (B, H, W, C), already divided by sqrt(C)
+    fmap2_levels: tuple[jax.Array, ...]
+    coords0: jax.Array
+
+    disparity_sign = -1.0
+
+    @classmethod
+    def build(cls, fmap1: jax.Array, fmap2: jax.Array, num_levels: int, coords0: jax.Array) -> "OnTheFlyMatches":
+        dtype = jnp.promote_types(fmap1.dtype, jnp.float32)
+        fmap1, fmap2 = fmap1.astype(dtype), fmap2.astype(dtype)
+        levels = [fmap2]
+        for _ in range(num_levels - 1):
+            levels.append(pool_width(levels[-1]))
+        return cls(fmap1 / jnp.sqrt(jnp.asarray(fmap1.shape[-1], dtype)), tuple(levels), coords0)
+
+    def lookup(self, coords1: jax.Array, radius: int) -> jax.Array:
+        taps = []
+        for level, fmap2 in enumerate(self.fmap2_levels):
+            x = coords1 / 2**level
+            x0 = jnp.floor(x)
+            weight = (x - x0)[..., None]
+            values = _neighbour_dots(self.fmap1, fmap2, x0.astype(jnp.int32) - radius, 2 * radius + 2)
+            taps.append(values[..., :-1] * (1.0 - weight) + values[..., 1:] * weight)
+        return jnp.concatenate(taps, axis=-1)
 
     def displacement(self, coords1: jax.Array) -> jax.Array:
         return coords1 - self.coords0
