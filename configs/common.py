@@ -106,4 +106,7 @@ def recipe(
     config.checkpoint_every = 10_000
     config.keep_checkpoints = 3
     config.eval_every = 10_000
+    # Resuming a workdir with another recipe than its config.json is refused unless True
+    # (the changes are recorded in config_history.json); another network always is.
+    config.allow_changes = False
     return config

@@ -23,22 +23,36 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
 import json
+import os
 import re
 import sys
 from pathlib import Path
 from typing import Any, Mapping
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import serialization, traverse_util
 
-from selective_jax.errors import CheckpointError, UserError
+from selective_jax import files
+from selective_jax.errors import CheckpointError, ConfigError, UserError
+from selective_jax.models import official
 from selective_jax.models.registry import MODELS, ModelSpec, get_model_spec
 from selective_jax.parts.mobilenet import is_backbone_module, timm_key_to_official
 
 CHECKPOINT_FORMAT = "selective-jax/1"
 _MAX_LISTED = 12
+# Weights load as float32. Wider floats lose nothing a model needs; narrower ones only
+# where asked (allow_reduced_precision); anything else (an int32 tensor gives an all-zero
+# disparity) is refused.
+FULL_PRECISION = ("float32", "float64")
+REDUCED_PRECISION = ("float16", "bfloat16")
+# Official arguments that set the compute dtype (official.config_fields) besides each
+# model's own official_args.
+PRECISION_ARGS = ("mixed_precision", "precision_dtype")
+_DAMAGED = "the file is damaged or from another version of selective-jax: convert or save it again"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,12 +263,51 @@ def _torch_shape(flax_shape, target: FlaxTarget) -> tuple[int, ...]:
 
 def _as_numpy(tensor: Any) -> np.ndarray:
     if hasattr(tensor, "detach"):  # a torch tensor
-        return tensor.detach().cpu().numpy()
+        tensor = tensor.detach().cpu()
+        if str(tensor.dtype) == "torch.bfloat16":  # numpy has no bfloat16: keep it as ml_dtypes'
+            return tensor.float().numpy().astype(jnp.bfloat16)
+        return tensor.numpy()
     return np.asarray(tensor)
 
 
-def load_torch_state_dict(path: str | Path) -> dict[str, np.ndarray]:
-    """Read an official ``.pth`` with the optional torch dependency."""
+def check_weights(arrays: Mapping[str, Any], source: str, allow_reduced_precision: bool = False) -> None:
+    """Refuse weights that would load as wrong numbers, naming their keys: non-float
+    tensors (cast to float32 they load silently, and int32 weights give an all-zero
+    disparity), NaN or inf values (a diverged or damaged run), and float16/bfloat16 ones
+    unless ``allow_reduced_precision``. BatchNorm's ``num_batches_tracked`` counters are
+    integers by design and never loaded."""
+    not_float, non_finite, reduced = [], [], []
+    for key, value in arrays.items():
+        if key.endswith("num_batches_tracked"):
+            continue
+        array = np.asarray(value)
+        dtype = array.dtype.name
+        if dtype not in FULL_PRECISION + REDUCED_PRECISION:
+            not_float.append(f"{key} ({dtype})")
+            continue
+        if dtype in REDUCED_PRECISION:
+            reduced.append(f"{key} ({dtype})")
+        if not np.isfinite(array.astype(np.float32)).all():
+            non_finite.append(key)
+    problems = [f"{len(names)} {what}: {_listing(names)}" for what, names in (
+        ("not floating point", not_float), ("holding NaN or inf", non_finite)) if names]
+    if problems:
+        raise CheckpointError(f"{source}: weights refused, {'; '.join(problems)}. The file is damaged, from a "
+                              "diverged run or not a model's weights: use another checkpoint")
+    if reduced and not allow_reduced_precision:
+        raise CheckpointError(
+            f"{source}: {len(reduced)} tensors in reduced precision: {_listing(reduced)}. To load them as float32 "
+            "anyway, convert the file once: python -m selective_jax.convert IN OUT --allow-reduced-precision"
+        )
+
+
+def _flat_arrays(variables: Mapping) -> dict[str, Any]:
+    return {"/".join(path): value for path, value in traverse_util.flatten_dict(dict(variables)).items()}
+
+
+def load_torch_state_dict(path: str | Path, allow_reduced_precision: bool = False) -> dict[str, np.ndarray]:
+    """Read an official ``.pth`` with the optional torch dependency; its tensors must pass
+    :func:`check_weights`."""
     try:
         import torch
     except ImportError:
@@ -273,7 +326,9 @@ def load_torch_state_dict(path: str | Path) -> dict[str, np.ndarray]:
             state = state[wrapper]
     if not isinstance(state, dict):
         raise CheckpointError(f"{path} holds a {type(state).__name__}, not a state_dict")
-    return {k: v.detach().cpu().numpy() for k, v in state.items() if hasattr(v, "detach")}
+    arrays = {k: _as_numpy(v) for k, v in state.items() if hasattr(v, "detach")}
+    check_weights(arrays, str(path), allow_reduced_precision)
+    return arrays
 
 
 def save_checkpoint(path: str | Path, spec: ModelSpec, config: Any, variables: Mapping) -> None:
@@ -284,24 +339,101 @@ def save_checkpoint(path: str | Path, spec: ModelSpec, config: Any, variables: M
         "config": json.dumps(dataclasses.asdict(config)),
         "variables": jax.tree_util.tree_map(np.asarray, dict(variables)),
     }
-    Path(path).write_bytes(serialization.msgpack_serialize(payload))
+    try:
+        files.write_bytes(path, serialization.msgpack_serialize(payload))
+    except OSError as error:
+        raise CheckpointError(files.write_problem(path, error)) from None
+
+
+def check_field_types(config_cls: type, fields: Mapping[str, Any], what: str) -> None:
+    """Refuse config values of the wrong type, naming the option (``what`` + its name):
+    JSON and config files give any type, and a wrong one fails deep inside the model
+    (a string where a number belongs) or not at all (any non-empty string is true)."""
+    defaults = {field.name: field.default for field in dataclasses.fields(config_cls)}
+    for name, value in fields.items():
+        default = defaults.get(name, dataclasses.MISSING)
+        if default is not dataclasses.MISSING and not _same_kind(value, default):
+            raise ConfigError(f"{what}{name} must be {_kind(default)}, got {value!r}")
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _same_kind(value: Any, default: Any) -> bool:
+    if isinstance(default, bool):
+        return isinstance(value, bool)
+    if isinstance(default, int):
+        return _is_int(value)
+    if isinstance(default, float):
+        return _is_int(value) or isinstance(value, (float, np.floating))
+    if isinstance(default, str):
+        return isinstance(value, str)
+    if isinstance(default, tuple):
+        return isinstance(value, (list, tuple)) and all(_is_int(v) for v in value)
+    return True
+
+
+def _kind(default: Any) -> str:
+    if isinstance(default, bool):
+        return "true or false"
+    if isinstance(default, int):
+        return "an integer"
+    if isinstance(default, float):
+        return "a number"
+    if isinstance(default, str):
+        return "a string"
+    return "a list of integers"
+
+
+def config_from_arch(spec: ModelSpec, arch: Any) -> Any:
+    """The config of the official ``train_stereo.py`` arguments ``arch`` (``--arch``).
+
+    Refuses what the official scripts would not take and this port would otherwise
+    ignore or fail on late: not a JSON object, a name no official script has (a typo
+    such as ``hiden_dim``), a value of the wrong type."""
+    _require_object(arch)
+    known = {name for other in MODELS.values() for name in other.official_args} | set(PRECISION_ARGS)
+    unknown = sorted(set(arch) - known)
+    if unknown:
+        hints = [f"{name!r} (did you mean {close[0]!r}?)" if (close := difflib.get_close_matches(name, known, 1))
+                 else repr(name) for name in unknown]
+        raise ConfigError(f"--arch has no official option {', '.join(hints)}; {spec.name} reads "
+                          f"{', '.join((*spec.official_args, *PRECISION_ARGS))}")
+    try:
+        fields = official.config_fields(arch, spec.official_args, spec.family.name)
+    except UserError:
+        raise
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"--arch: {error}; give the official options their official types") from None
+    check_field_types(spec.config_cls, fields, "--arch ")
+    return spec.config(**fields)
+
+
+def _require_object(arch: Any) -> None:
+    if not isinstance(arch, Mapping):
+        raise ConfigError(f"--arch must be a JSON object of official options, e.g. '{{\"n_gru_layers\": 2}}', got {arch!r}")
 
 
 def load_official(
-    path: str | Path, model: str | None = None, arch: Mapping[str, Any] | None = None, config: Any = None
+    path: str | Path,
+    model: str | None = None,
+    arch: Mapping[str, Any] | None = None,
+    config: Any = None,
+    allow_reduced_precision: bool = False,
 ) -> tuple[ModelSpec, Any, dict]:
     """An official ``.pth`` as (spec, config, variables).
 
     ``model`` None: told from the checkpoint's keys (:func:`identify_model`). The config is
     ``config``, else the model's with the official arguments ``arch`` (e.g.
-    ``{"n_gru_layers": 2}``). A checkpoint of another released model than ``model`` is
-    named as such.
+    ``{"n_gru_layers": 2}``, :func:`config_from_arch`). A checkpoint of another released
+    model than ``model`` is named as such. Weights must pass :func:`check_weights`.
     """
-    if arch is not None and not isinstance(arch, Mapping):
-        raise CheckpointError(f"--arch must be a JSON object of official options, e.g. '{{\"n_gru_layers\": 2}}', got {arch!r}")
-    state = load_torch_state_dict(path)
+    if arch is not None:
+        _require_object(arch)  # before reading the file
+    state = load_torch_state_dict(path, allow_reduced_precision)
     spec = identify_model(state, str(path)) if model is None else get_model_spec(model)
-    config = config if config is not None else spec.config_from_official(arch or {})
+    config = config if config is not None else config_from_arch(spec, arch or {})
     match = match_state_dict(state, spec, config)
     if not match.mismatches:
         return spec, config, match.variables
@@ -326,6 +458,7 @@ def load_checkpoint(
     ``model`` (a registry name), when given, must match the checkpoint; for a ``.pth``
     without it the model is told from the keys. ``config`` defaults to the one stored
     in the file (for ``.pth``: the model's, with the official arguments ``arch``).
+    Weights must pass :func:`check_weights`.
     """
     path = Path(path)
     if not path.exists():
@@ -338,20 +471,49 @@ def load_checkpoint(
         raise CheckpointError(f"{path} is not a selective-jax checkpoint ({error})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a selective-jax checkpoint (no {CHECKPOINT_FORMAT} header)")
+    absent = [field for field in ("model", "config", "variables") if field not in payload]
+    if absent:
+        raise CheckpointError(f"{path}: the checkpoint has no {' or '.join(absent)} field; {_DAMAGED}")
+    if payload["model"] not in MODELS:
+        raise CheckpointError(f"{path} holds a model this version does not know, {payload['model']!r}; {_DAMAGED}")
     spec = get_model_spec(payload["model"])
     if model is not None and model != spec.name:
         raise CheckpointError(f"{path} holds a {spec.name} checkpoint, not {model}: pass --model {spec.name} or leave it out")
-    try:
-        stored = spec.config_cls(**json.loads(payload["config"]))
-    except (TypeError, json.JSONDecodeError) as error:
-        raise CheckpointError(f"{path}: its stored config does not fit {spec.name} ({error})") from None
+    stored, defaulted = _stored_config(path, spec, payload["config"])
     config = config or stored
     variables = payload["variables"]
-    _check_tree(path, spec, config, variables)
+    if not isinstance(variables, dict):
+        raise CheckpointError(f"{path}: its variables are not a tree of arrays; {_DAMAGED}")
+    check_weights(_flat_arrays(variables), str(path))
+    _check_tree(path, spec, config, variables, defaulted if config is stored else [])
     return spec, config, variables
 
 
-def _check_tree(path: Path, spec: ModelSpec, config: Any, variables: Mapping) -> None:
+def _stored_config(path: Path, spec: ModelSpec, text: Any) -> tuple[Any, list[str]]:
+    """A converted checkpoint's config, and the fields it lacks, taken at their defaults:
+    a field added to the port after the file was written keeps its old behaviour so
+    (where the weights no longer fit, :func:`_check_tree` names the missing fields).
+    What no version writes is refused: bad JSON, unknown fields, wrong types."""
+    try:
+        fields = json.loads(text)
+    except (TypeError, json.JSONDecodeError) as error:
+        raise CheckpointError(f"{path}: its stored config is not valid JSON ({error}); {_DAMAGED}") from None
+    if not isinstance(fields, dict):
+        raise CheckpointError(f"{path}: its stored config is not a JSON object; {_DAMAGED}")
+    names = [field.name for field in dataclasses.fields(spec.config_cls)]
+    unknown = sorted(set(fields) - set(names))
+    if unknown:
+        raise CheckpointError(f"{path}: its stored config has keys {spec.name} does not know: "
+                              f"{', '.join(unknown)}; {_DAMAGED}")
+    try:
+        check_field_types(spec.config_cls, fields, f"{path}: its stored config's ")
+        config = spec.config_cls(**fields)
+    except ConfigError as error:
+        raise CheckpointError(f"{error}; {_DAMAGED}") from None
+    return config, [name for name in names if name not in fields]
+
+
+def _check_tree(path: Path, spec: ModelSpec, config: Any, variables: Mapping, defaulted: list[str]) -> None:
     expected = {
         k: tuple(v.shape)
         for k, v in traverse_util.flatten_dict(dict(spec.variable_shapes(config))).items()
@@ -361,8 +523,10 @@ def _check_tree(path: Path, spec: ModelSpec, config: Any, variables: Mapping) ->
         missing = ["/".join(k) for k in expected if k not in found]
         extra = ["/".join(k) for k in found if k not in expected]
         shaped = ["/".join(k) for k in expected if k in found and expected[k] != found[k]]
+        cause = (f"its stored config lacks {', '.join(defaulted)} (taken at the default{'s' * (len(defaulted) > 1)}); "
+                 if defaulted else "")
         raise CheckpointError(
-            f"{path} does not fit {spec.name} with {config}: missing {_listing(missing) or 'none'}; "
+            f"{path} does not fit {spec.name} with {config}: {cause}missing {_listing(missing) or 'none'}; "
             f"unexpected {_listing(extra) or 'none'}; mis-shaped {_listing(shaped) or 'none'}"
         )
 
@@ -425,16 +589,40 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--arch", default="{}", help='architecture options as JSON, official names, e.g. \'{"n_gru_layers": 2}\''
     )
+    parser.add_argument("--allow-reduced-precision", action="store_true",
+                        help="accept float16/bfloat16 tensors (stored as float32); refused by default")
     args = parser.parse_args(argv)
     try:
-        spec, config, variables = load_official(args.input, args.model, json.loads(args.arch))
+        arch = _parse_arch(args.arch)
+        _check_output(Path(args.input), Path(args.output))
+        replaced = Path(args.output).is_file()
+        spec, config, variables = load_official(args.input, args.model, arch,
+                                                allow_reduced_precision=args.allow_reduced_precision)
         save_checkpoint(args.output, spec, config, variables)
-    except (UserError, json.JSONDecodeError) as error:
+    except UserError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     n = sum(np.size(v) for v in jax.tree_util.tree_leaves(variables.get("params", {})))
-    print(f"wrote {args.output}: {spec.name}, {n:,} parameters")
+    print(f"wrote {args.output}{' (replaced the file that was there)' * replaced}: {spec.name}, {n:,} parameters")
     return 0
+
+
+def _parse_arch(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ConfigError(f"--arch is not valid JSON ({error}): give an object such as '{{\"n_gru_layers\": 2}}'") from None
+
+
+def _check_output(source: Path, output: Path) -> None:
+    """Refuse an output that would destroy the input or cannot be written, before the
+    conversion."""
+    if output.resolve() == source.resolve() or (output.exists() and source.exists() and os.path.samefile(output, source)):
+        raise CheckpointError(f"the output {output} is the input checkpoint: converting onto it would destroy "
+                              "the official file; give another output path, e.g. model.msgpack")
+    problem = files.output_problem(output, "the output")
+    if problem:
+        raise CheckpointError(problem)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,9 @@ thresholds and aggregation. Common to all, as in the official code:
   the same ``|gt| < 192`` masks.
 * A pixel counts where the reader's ``valid >= 0.5`` and the protocol's extra mask hold.
 * "bad-x" / ">x px" is the share of counted pixels with error strictly above x, in percent.
+* A NaN or infinite prediction at a counted pixel is an error of inf px
+  (:func:`selective_jax.metrics.absolute_error`): an outlier at every threshold, and an
+  EPE of inf; the table says how many such pixels there were.
 
 Aggregations (the paper's numbers depend on them):
 
@@ -58,7 +61,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from selective_jax import metrics
+from selective_jax import files, metrics
 from selective_jax.data.readers import build_dataset
 from selective_jax.errors import UserError
 from selective_jax.inference import Forward, load_model, pad_to_multiple, unpad
@@ -279,12 +282,14 @@ def get_protocol(dataset: str, *, resolution: str = "F", edge_regions: bool = Fa
 @dataclasses.dataclass(frozen=True)
 class PairStats:
     """The sums of one pair from which every aggregation follows: per region the counted
-    pixels and the sum of their errors, per outlier metric the pixels over its threshold."""
+    pixels and the sum of their errors, per outlier metric the pixels over its threshold;
+    and the counted pixels (of any region) whose prediction is NaN or inf."""
 
     name: str
     pixels: Mapping[str, int]
     error_sums: Mapping[str, float]
     outliers: Mapping[str, int]
+    non_finite: int = 0
 
     def numerator(self, metric: Metric) -> float:
         return self.error_sums[metric.region] if metric.threshold is None else self.outliers[metric.key]
@@ -315,7 +320,8 @@ def pair_stats(protocol: Protocol, name: str, pred: np.ndarray, gt: np.ndarray,
         m.key: int(m.is_outlier(error[regions[m.region]], gt[regions[m.region]]).sum())
         for m in protocol.metrics if m.threshold is not None
     }
-    return PairStats(name, pixels, error_sums, outliers)
+    counted = np.logical_or.reduce([np.asarray(mask) for mask in regions.values()])
+    return PairStats(name, pixels, error_sums, outliers, metrics.non_finite(pred, counted))
 
 
 def aggregate(protocol: Protocol, stats: Sequence[PairStats]) -> dict[str, float]:
@@ -360,6 +366,10 @@ class Evaluation:
     def pairs(self) -> int:
         return len(next(iter(self.stats.values())))
 
+    def non_finite(self) -> dict[int, int]:
+        """Per iteration count, the counted pixels of all pairs predicted NaN or inf."""
+        return {k: sum(s.non_finite for s in pairs) for k, pairs in self.stats.items()}
+
     def region_fractions(self) -> dict[str, float]:
         """Share of the counted pixels of all pairs in each region of the protocol's
         partition (e.g. edges, non-edges)."""
@@ -389,10 +399,11 @@ class Evaluation:
             "pairs": self.pairs,
             "iters": list(self.iters),
             "results": {str(k): v for k, v in self.results.items()},
+            "non_finite_pixels": {str(k): v for k, v in self.non_finite().items()},
             "region_fractions": self.region_fractions(),
             "timing": self.timing(),
             "per_pair": [
-                {"name": s.name, "iters": k, "pixels": dict(s.pixels),
+                {"name": s.name, "iters": k, "pixels": dict(s.pixels), "non_finite": s.non_finite,
                  **{m.key: s.value(m) for m in self.protocol.metrics}}
                 for k, pairs in self.stats.items() for s in pairs
             ],
@@ -474,6 +485,9 @@ def format_table(evaluation: Evaluation, model: str) -> str:
     timing = evaluation.timing()
     footer = [f"{region}: {100 * fraction:.2f}% of the counted pixels"
               for region, fraction in evaluation.region_fractions().items()]
+    footer += [f"{count} counted pixel{'s' * (count != 1)} predicted NaN or inf"
+               f"{f' at {k} iterations' if len(iters) > 1 else ''}: each counts as an error of inf px"
+               for k, count in evaluation.non_finite().items() if count]
     if evaluation.seconds:
         footer.append(f"time per pair {timing['seconds_per_pair_mean']:.3f} s (median "
                       f"{timing['seconds_per_pair_median']:.3f} s, {timing['timed_pairs']} pairs, after compilation; "
@@ -559,20 +573,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_config = load_run_config(args.config) if args.config else None
         loaded = load_model(args.checkpoint, args.model, run_config=run_config, overrides={"dtype": args.precision})
         spec, config = loaded.spec, loaded.config
+        output = Path(args.output or f"outputs/eval/{spec.name}_{args.dataset}.json")
+        problem = files.output_problem(output, "--output", create_folder=True)
+        if problem:  # before the evaluation, not after it
+            raise EvalError(problem)
         forward = Forward(spec, config, args.iters)
         evaluation = evaluate(protocol, source, forward, jax.device_put(loaded.variables), args.limit,
                               progress=not args.no_progress)
-        output = Path(args.output or f"outputs/eval/{spec.name}_{args.dataset}.json")
+        print(format_table(evaluation, spec.name))  # first: a failed write keeps the table
         payload = {"model": spec.name, "checkpoint": str(args.checkpoint), "config": dataclasses.asdict(config),
                    "root": str(args.root), **evaluation.to_json()}
+        replaced = output.is_file()
         try:
-            output.parent.mkdir(parents=True, exist_ok=True)
-            output.write_text(json.dumps(payload, indent=2, allow_nan=True))
+            files.write_text(output, json.dumps(payload, indent=2, allow_nan=True))
         except OSError as error:
-            raise EvalError(f"--output {output}: {error.strerror or error}") from None
+            raise EvalError(f"--output {files.write_problem(output, error)}") from None
     except UserError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    print(format_table(evaluation, spec.name))
-    print(f"wrote {output}")
+    print(f"wrote {output}{' (replaced the file that was there)' * replaced}")
     return 0

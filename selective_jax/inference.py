@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from selective_jax.convert import load_checkpoint
-from selective_jax.errors import CheckpointError, UserError
+from selective_jax.errors import CheckpointError, ConfigError, UserError
 from selective_jax.models.registry import ModelSpec, get_model_spec
 
 PAD_MULTIPLE = 32  # the official evaluation and demo pad to multiples of 32
@@ -112,7 +112,7 @@ def load_model(
 
 
 def _load_workdir(path: Path, model: str | None, run_config: Any) -> tuple[ModelSpec, Any, Any]:
-    from selective_jax.training import trainer  # orbax and grain: only for workdirs
+    from selective_jax.training import trainer, workdir  # orbax and grain: only for workdirs
 
     if run_config is None:
         raise CheckpointError(f"--checkpoint {path} is a training workdir: also give the --config it was trained "
@@ -124,6 +124,10 @@ def _load_workdir(path: Path, model: str | None, run_config: Any) -> tuple[Model
     if model is not None and model != spec.name:
         raise CheckpointError(f"the run config trains {spec.name}, not --model {model}")
     config = trainer.model_config_from(spec, run_config)
+    try:
+        workdir.check_architecture(path, run_config)
+    except ConfigError as error:
+        raise CheckpointError(f"--checkpoint {error}") from None
     like = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), spec.variable_shapes(config))
     try:
         with warnings.catch_warnings():

@@ -10,6 +10,11 @@ returns one float over the valid pixels:
   Flow "D1"), :func:`bad1` (> 1 px, the official ETH3D number) and :func:`bad2`
   (> 2 px, the official Middlebury number) fix the threshold.
 
+A non-finite prediction (NaN or inf) at a valid pixel is an error of inf px: it counts
+as wrong at every threshold and makes the EPE inf, so a broken model cannot score well
+(``NaN > threshold`` is False, and a NaN mean is easily dropped); :func:`non_finite`
+counts those pixels for the commands to report.
+
 With no valid pixel every metric is NaN. Dataset-specific masks (the official code
 also drops ground truth at or above 192 px for KITTI and Scene Flow, or occluded
 pixels for ETH3D and Middlebury) are the caller's: fold them into ``valid``.
@@ -23,12 +28,19 @@ D1_THRESHOLD = 3.0
 
 
 def absolute_error(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """The per-pixel error map ``|pred - gt|`` in float64 (every metric here and every
-    evaluation protocol starts from it)."""
+    """The per-pixel error map ``|pred - gt|`` in float64, inf where it is not finite
+    (every metric here and every evaluation protocol starts from it)."""
     pred, gt = np.asarray(pred), np.asarray(gt)
     if pred.shape != gt.shape:
         raise ValueError(f"prediction {pred.shape} and ground truth {gt.shape} differ in shape")
-    return np.abs(pred.astype(np.float64) - gt.astype(np.float64))
+    with np.errstate(invalid="ignore"):
+        error = np.abs(pred.astype(np.float64) - gt.astype(np.float64))
+    return np.where(np.isnan(error), np.inf, error)
+
+
+def non_finite(pred: np.ndarray, valid: np.ndarray) -> int:
+    """How many valid pixels have a NaN or infinite prediction."""
+    return int(np.count_nonzero(~np.isfinite(np.asarray(pred)) & (np.asarray(valid) >= 0.5)))
 
 
 def _errors(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> np.ndarray:

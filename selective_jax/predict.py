@@ -613,8 +613,11 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise PredictError(f"--color-range MIN MAX must be finite numbers of px, got {args.color_range}")
     if args.color_range and not args.color_range[1] > args.color_range[0]:
         raise PredictError(f"--color-range MIN MAX needs MAX > MIN, got {args.color_range}")
-    if Path(args.output_dir).exists() and not Path(args.output_dir).is_dir():
-        raise PredictError(f"--output-dir {args.output_dir} is a file: give a folder (it is created if missing)")
+    output_dir = Path(args.output_dir)
+    existing = next(path for path in (output_dir, *output_dir.parents) if path.exists())
+    if not existing.is_dir():
+        where = "" if existing == output_dir else f": {existing} is a file, not a folder"
+        raise PredictError(f"--output-dir {output_dir}{where or ' is a file'}; give a folder (it is created if missing)")
     if args.max_disp is not None and args.max_disp <= 0:
         raise PredictError(f"--max-disp must be positive, got {args.max_disp}")
 

@@ -19,6 +19,8 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from selective_jax import files
+
 DISPARITY_COLORMAP = cv2.COLORMAP_TURBO
 ATTENTION_COLORMAP = cv2.COLORMAP_INFERNO
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -116,8 +118,11 @@ def attention_picture(attention: np.ndarray, legend: bool = True) -> np.ndarray:
 
 
 def write_png(path: str | Path, rgb: np.ndarray) -> None:
-    """Write an (H, W, 3) uint8 RGB picture, creating its folder."""
+    """Write an (H, W, 3) uint8 RGB picture, creating its folder; atomically
+    (:func:`selective_jax.files.write_bytes`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
+    ok, encoded = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise OSError(f"could not encode {path} as PNG")
+    files.write_bytes(path, encoded.tobytes())

@@ -14,6 +14,7 @@ import re
 import cv2
 import numpy as np
 
+from selective_jax import files
 from selective_jax.errors import DatasetError
 
 # The official loader marks dense ground truth with |disparity| >= 1024 as invalid.
@@ -62,7 +63,8 @@ def read_pfm(path: str) -> np.ndarray:
 
 
 def write_pfm(path: str, array: np.ndarray, *, little_endian: bool = True) -> None:
-    """Writes a (H, W) or (H, W, 3) array as PFM (top row of ``array`` = top of the image)."""
+    """Writes a (H, W) or (H, W, 3) array as PFM (top row of ``array`` = top of the image),
+    atomically (:func:`selective_jax.files.write_bytes`)."""
     array = np.asarray(array, dtype=np.float32)
     if array.ndim == 2:
         magic = b"Pf"
@@ -73,19 +75,35 @@ def write_pfm(path: str, array: np.ndarray, *, little_endian: bool = True) -> No
     height, width = array.shape[:2]
     scale = b"-1.0" if little_endian else b"1.0"
     rows = array[::-1].astype("<f4" if little_endian else ">f4")
-    with open(path, "wb") as f:
-        f.write(magic + b"\n" + f"{width} {height}".encode() + b"\n" + scale + b"\n")
-        f.write(rows.tobytes())
+    files.write_bytes(path, magic + b"\n" + f"{width} {height}".encode() + b"\n" + scale + b"\n" + rows.tobytes())
+
+
+def decode_image(encoded: bytes, flags: int, what: str) -> np.ndarray | None:
+    """``cv2.imdecode`` of a file's bytes, None where they do not decode. OpenCV raises
+    instead for an empty file and for a header that declares more pixels than it
+    decodes (``CV_IO_MAX_IMAGE_PIXELS``, 2**30 by default): those become DatasetErrors
+    naming ``what`` and saying so."""
+    if not encoded:
+        raise DatasetError(f"{what}: empty file (0 bytes); give a PNG or JPEG image")
+    # libjpeg decodes a cut-off JPEG with a grey bottom and only a warning: require the end marker.
+    if encoded[:2] == b"\xff\xd8" and b"\xff\xd9" not in encoded[-64:]:
+        raise DatasetError(f"{what}: truncated JPEG (no end-of-image marker)")
+    try:
+        return cv2.imdecode(np.frombuffer(encoded, np.uint8), flags)
+    except cv2.error as error:
+        if "CV_IO_MAX_IMAGE_PIXELS" in str(error):
+            raise DatasetError(
+                f"{what}: its header declares more pixels than OpenCV decodes (CV_IO_MAX_IMAGE_PIXELS): the file "
+                "is corrupt, or, for a real image that large, raise the limit with OPENCV_IO_MAX_IMAGE_PIXELS"
+            ) from None
+        raise DatasetError(f"{what}: cannot decode image ({str(error).strip().splitlines()[-1]})") from None
 
 
 def _imread(path: str, flags: int) -> np.ndarray:
     _require_file(path)
     with open(path, "rb") as f:
         encoded = f.read()
-    # libjpeg decodes a cut-off JPEG with a grey bottom and only a warning: require the end marker.
-    if encoded[:2] == b"\xff\xd8" and b"\xff\xd9" not in encoded[-64:]:
-        raise DatasetError(f"{path}: truncated JPEG (no end-of-image marker)")
-    image = cv2.imdecode(np.frombuffer(encoded, np.uint8), flags)
+    image = decode_image(encoded, flags, path)
     if image is None or image.size == 0:
         raise DatasetError(f"{path}: cannot decode image (truncated or not an image file)")
     return image
@@ -108,7 +126,7 @@ def read_rgb(path: str) -> np.ndarray:
 
 def decode_rgb_bytes(encoded: bytes, what: str) -> np.ndarray:
     """Decodes PNG/JPEG bytes to uint8 (H, W, 3) RGB; ``what`` names the record in errors."""
-    image = cv2.imdecode(np.frombuffer(encoded, np.uint8), cv2.IMREAD_COLOR)
+    image = decode_image(encoded, cv2.IMREAD_COLOR, what)
     if image is None:
         raise DatasetError(f"{what}: cannot decode image bytes (corrupt record)")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
