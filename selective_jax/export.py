@@ -18,12 +18,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import io
 import math
-import os
 import re
 import sys
-import tempfile
 from pathlib import Path
 
 import jax
@@ -31,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import export as jax_export
 
+from selective_jax import files
 from selective_jax.errors import UserError
 from selective_jax.inference import PAD_MULTIPLE, load_model, pad_to_multiple, unpad
 from selective_jax.predict import read_image
@@ -82,23 +80,6 @@ def export_stablehlo(spec, config, variables, size: tuple[int, int], iters: int)
     raise ExportError(f"{spec.name} does not export: " + "; ".join(failures))
 
 
-def write_atomically(path: Path, data: bytes) -> None:
-    """Write through a temporary file in the same folder and rename, so a failed write
-    leaves no half file."""
-    if not path.parent.is_dir():
-        raise ExportError(f"--output {path}: its folder {path.parent} does not exist; create it first")
-    if path.is_dir():
-        raise ExportError(f"--output {path} is a folder; give a file name")
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(handle, "wb") as file:
-            file.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
 def load_artifact(path: str | Path) -> jax_export.Exported:
     path = Path(path)
     if not path.is_file():
@@ -139,10 +120,11 @@ def _export_command(args: argparse.Namespace) -> int:
         raise ExportError("exporting needs --checkpoint, --size H W and --output (or --run FILE to run an artifact)")
     if args.iters < 1:
         raise ExportError(f"--iters must be at least 1, got {args.iters}")
+    output = Path(args.output)
+    _check_output(output)
     loaded = load_model(args.checkpoint, args.model, overrides={"dtype": args.precision})
     artifact = export_stablehlo(loaded.spec, loaded.config, loaded.variables, tuple(args.size), args.iters)
-    output = Path(args.output)
-    write_atomically(output, artifact.data)
+    _write(output, lambda: files.write_bytes(output, artifact.data))
     sizes = (f"any height and width that are multiples of {artifact.multiple}" if artifact.symbolic_size
              else f"{args.size[0]}x{args.size[1]} only (the model does not trace with symbolic sizes)")
     print(f"wrote {output} ({len(artifact.data) / 2**20:.1f} MiB): {loaded.spec.name}, {args.iters} iterations, "
@@ -153,6 +135,8 @@ def _export_command(args: argparse.Namespace) -> int:
 def _run_command(args: argparse.Namespace) -> int:
     if not (args.left and args.right):
         raise ExportError("--run needs --left and --right image files")
+    if args.output:
+        _check_output(Path(args.output))
     exported = load_artifact(args.run)
     left, right = read_image(args.left), read_image(args.right)
     if left.shape != right.shape:
@@ -160,16 +144,23 @@ def _run_command(args: argparse.Namespace) -> int:
                           "a rectified pair has one size")
     disparity = run_artifact(exported, left, right)
     if args.output:
-        write_atomically(Path(args.output), _npy_bytes(disparity))
+        _write(Path(args.output), lambda: files.write_npy(args.output, disparity.astype(np.float32)))
     print(f"disparity {disparity.shape[1]}x{disparity.shape[0]}: min {disparity.min():.2f}, "
           f"max {disparity.max():.2f} px" + (f" -> {args.output}" if args.output else ""))
     return 0
 
 
-def _npy_bytes(array: np.ndarray) -> bytes:
-    buffer = io.BytesIO()
-    np.save(buffer, array.astype(np.float32))
-    return buffer.getvalue()
+def _check_output(path: Path) -> None:
+    problem = files.output_problem(path, "--output")
+    if problem:
+        raise ExportError(problem)
+
+
+def _write(path: Path, write) -> None:
+    try:
+        write()
+    except OSError as error:
+        raise ExportError(f"--output {files.write_problem(path, error)}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,9 +11,12 @@ from __future__ import annotations
 
 import errno
 import functools
+import io
 import os
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 # What to do about the errors a write meets most; others get the system's message alone.
 _ADVICE = {
@@ -55,6 +58,13 @@ def write_bytes(path: str | Path, data: bytes) -> None:
 def write_text(path: str | Path, text: str) -> None:
     """:func:`write_bytes` for text (UTF-8)."""
     write_bytes(path, text.encode())
+
+
+def write_npy(path: str | Path, array: np.ndarray) -> None:
+    """:func:`write_bytes` for a ``.npy`` array."""
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    write_bytes(path, buffer.getvalue())
 
 
 @functools.cache

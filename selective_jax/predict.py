@@ -36,7 +36,6 @@ import argparse
 import contextlib
 import dataclasses
 import glob
-import io
 import math
 import os
 import sys
@@ -456,12 +455,6 @@ def write_kitti_png(path: str | Path, disparity: np.ndarray) -> None:
     files.write_bytes(path, encoded.tobytes())
 
 
-def _npy_bytes(array: np.ndarray) -> bytes:
-    buffer = io.BytesIO()
-    np.save(buffer, array)
-    return buffer.getvalue()
-
-
 def level_names(predictor: Predictor) -> list[str]:
     """``gru04``, ``gru08``, ``gru16``: the official names of the GRU levels, by their
     downsampling factor."""
@@ -500,7 +493,7 @@ def write_outputs(
         if "color" in kinds:
             visualize.write_png(target("color"), visualize.disparity_picture(disparity, color_range, legend))
         if "npy" in kinds:
-            files.write_bytes(target("npy"), _npy_bytes(disparity.astype(np.float32)))
+            files.write_npy(target("npy"), disparity.astype(np.float32))
         if "pfm" in kinds:
             frame_io.write_pfm(str(target("pfm")), disparity)
         if "kitti" in kinds:

@@ -61,7 +61,7 @@ def test_bad_export_requests_get_one_line(igev_artifact, tmp_path, capsys):
         (["--checkpoint", str(checkpoint), "--size", "100", "128", "--output", str(tmp_path / "a")],
          "--size 100 128 must be positive multiples of 32"),
         (["--checkpoint", str(checkpoint), "--size", "96", "128", "--output", str(tmp_path / "missing/a")],
-         "does not exist; create it first"),
+         "does not exist: create it or choose another path"),
         (["--run", str(checkpoint), "--left", "x.png", "--right", "y.png"], "not a serialized StableHLO artifact"),
         (["--run", str(tmp_path / "none.stablehlo"), "--left", "x.png", "--right", "y.png"], "no such file"),
     ]
