@@ -23,20 +23,22 @@ import numpy as np
 import optax
 import orbax.checkpoint as ocp
 import tqdm
+from flax import traverse_util
 from flax.training import train_state
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from tensorboardX import SummaryWriter
 
-from selective_jax import metrics
-from selective_jax.convert import load_backbone, load_checkpoint, load_torch_state_dict
+from selective_jax import files, metrics
+from selective_jax.convert import check_field_types, check_weights, load_backbone, load_checkpoint, load_torch_state_dict
 from selective_jax.data.mixtures import build_mixture
 from selective_jax.data.pipeline import make_train_iterator
 from selective_jax.data.readers import build_dataset
 from selective_jax.data.synthetic import SyntheticStereo
-from selective_jax.errors import ConfigError
+from selective_jax.errors import CheckpointError, ConfigError
 from selective_jax.inference import Forward, pad_to_multiple, unpad
 from selective_jax.models.registry import ModelSpec, get_model_spec
+from selective_jax.training import workdir as workdirs
 from selective_jax.training.loss import sequence_loss
 
 BATCH_KEYS = ("left", "right", "disp", "valid")
@@ -204,13 +206,16 @@ class Trainer:
 
 def validate(forward: Forward, variables, samples) -> dict[str, float]:
     """Mean per-pair EPE and D1 (> 3 px) over ``samples`` (dicts of left/right/disp/valid),
-    each pair's pixels counted where ``valid`` (the loss's validity mask folded in)."""
-    epes, d1s = [], []
+    each pair's pixels counted where ``valid`` (the loss's validity mask folded in), and
+    ``non_finite``: the counted pixels predicted NaN or inf (errors of inf px, so a
+    broken model's EPE is inf, not dropped by the mean; a pair without counted pixels is)."""
+    epes, d1s, non_finite = [], [], 0
     for sample in samples:
         pred = _predict_sample(forward, variables, sample)
         epes.append(metrics.epe(pred, sample["disp"], sample["valid"]))
         d1s.append(metrics.d1(pred, sample["disp"], sample["valid"]))
-    return {"epe": float(np.nanmean(epes)), "d1": float(np.nanmean(d1s))}
+        non_finite += metrics.non_finite(pred, sample["valid"])
+    return {"epe": float(np.nanmean(epes)), "d1": float(np.nanmean(d1s)), "non_finite": non_finite}
 
 
 def validation_masks(samples: list[dict], max_disp: float) -> list[dict]:
@@ -226,7 +231,7 @@ def mean_metrics(history: list[Mapping[str, jax.Array]]) -> dict[str, float]:
 
 
 def write_json(path: Path, payload: Mapping[str, Any]) -> None:
-    path.write_text(json.dumps(payload, indent=2, sort_keys=True))
+    files.write_text(path, json.dumps(payload, indent=2, sort_keys=True))
 
 
 class Throughput:
@@ -244,8 +249,11 @@ class Throughput:
 
 
 def model_config_from(spec: ModelSpec, config) -> Any:
-    """The model's config: its registry preset with the run config's ``arch`` on top."""
-    return spec.config(**config.arch)
+    """The model's config: its registry preset with the run config's ``arch`` on top
+    (each option's type checked: a config file may give any)."""
+    arch = {key: config.arch[key] for key in config.arch}
+    check_field_types(spec.config_cls, arch, "--config.arch.")
+    return spec.config(**arch)
 
 
 def loss_max_disp(spec: ModelSpec, model_config, config) -> float:
@@ -280,16 +288,37 @@ def checkpoint_manager(workdir: Path, config) -> ocp.CheckpointManager:
 
 
 def restore_variables(workdir: Path, like: Mapping[str, Any]) -> dict:
-    """Parameters and batch statistics of another run's newest checkpoint."""
+    """Parameters and batch statistics of another run's newest checkpoint, which must
+    restore into ``like`` (a CheckpointError says why not) and pass ``check_weights``."""
     with ocp.CheckpointManager(Path(workdir).absolute() / "checkpoints") as manager:
         step = manager.latest_step()
         if step is None:
             raise FileNotFoundError(f"init_from={workdir} holds no checkpoint")
-        restored = manager.restore(
-            step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(partial_restore=True, item={
-                "params": like["params"], "batch_stats": like.get("batch_stats", {})}))
-        )
-    return dict(restored["state"])
+        where = f"checkpoint step {step} in {workdir}"
+        try:
+            restored = manager.restore(
+                step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(partial_restore=True, item={
+                    "params": like["params"], "batch_stats": like.get("batch_stats", {})}))
+            )
+        except Exception as error:  # orbax and tensorstore raise many types
+            raise CheckpointError(f"{where} does not restore ({workdirs.first_line(error)}): is it damaged, or of "
+                                  "another network than the config gives?") from None
+    variables = dict(restored["state"])
+    _check_restored_shapes(where, variables, like)
+    check_weights({"/".join(k): v for k, v in traverse_util.flatten_dict(variables).items()}, where)
+    return variables
+
+
+def _check_restored_shapes(where: str, variables: Mapping, like: Mapping) -> None:
+    """Orbax restores a checkpoint of another network as it is, mis-shaped for ``like``."""
+    found = {k: np.shape(v) for k, v in traverse_util.flatten_dict(dict(variables)).items()}
+    expected = {k: np.shape(v) for k, v in traverse_util.flatten_dict(
+        {"params": like["params"], "batch_stats": like.get("batch_stats", {})}).items()}
+    wrong = ["/".join(k) for k, shape in expected.items() if found.get(k) != shape]
+    if wrong:
+        shown = ", ".join(wrong[:6]) + (f", ... ({len(wrong) - 6} more)" if len(wrong) > 6 else "")
+        raise CheckpointError(f"{where} does not fit the config's network (missing or mis-shaped: {shown}): "
+                              "give the config it was trained with")
 
 
 def train_source(config):
@@ -324,13 +353,17 @@ def train_and_evaluate(config, workdir: str | Path, until_step: int | None = Non
     ``until_step`` stops this process after that step (with a checkpoint), e.g. to fit
     a scheduler's time limit; running again continues the same run. Returns the
     validation end-point error before and (once the run is complete) after training.
+    The config is checked, and compared with the workdir's, before any work
+    (:mod:`selective_jax.training.workdir`).
     """
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    workdirs.check_config(config)
+    workdirs.prepare(workdir)
     spec = get_model_spec(config.model)
     model_config = model_config_from(spec, config)
+    changes = workdirs.check_resume(workdir, config)
     if config.batch_size % jax.process_count():
-        raise ValueError(f"batch_size {config.batch_size} must divide over {jax.process_count()} processes")
+        raise ConfigError(f"--config.batch_size {config.batch_size} must divide over {jax.process_count()} processes")
     schedule = onecycle_schedule(config.lr, config.num_steps + 100)
     max_disp = loss_max_disp(spec, model_config, config)
     trainer = Trainer(spec, model_config, config.train_iters, schedule, max_disp)
@@ -350,19 +383,18 @@ def train_and_evaluate(config, workdir: str | Path, until_step: int | None = Non
         yjitter=config.data.yjitter,
     )
     manager = checkpoint_manager(workdir, config)
-    start = manager.latest_step() or 0
-    if start:
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state)
-        restored = manager.restore(
-            start,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), data=grain.checkpoint.CheckpointRestore(iterator)
-            ),
-        )
-        state = restored["state"]
+    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state)
+
+    def restore(step: int):
+        return manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract), data=grain.checkpoint.CheckpointRestore(iterator)))["state"]
+
     is_main = jax.process_index() == 0
+    start, restored = workdirs.restore_newest(manager, workdir, restore, is_main)
+    if start:
+        state = restored
     if is_main:
-        (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
+        workdirs.record_config(workdir, config, changes, start)
     writer = SummaryWriter(str(workdir / "tensorboard")) if is_main else None
     forward = Forward(spec, model_config, config.valid_iters)
     samples = validation_masks(validation_samples(config), max_disp)
@@ -370,12 +402,12 @@ def train_and_evaluate(config, workdir: str | Path, until_step: int | None = Non
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     if "epe_before" not in summary:
         before = validate(forward, _eval_variables(state), samples)
-        summary.update(epe_before=before["epe"], d1_before=before["d1"])
+        summary.update(epe_before=before["epe"], d1_before=before["d1"], non_finite_before=before["non_finite"])
         if is_main:
             write_json(summary_path, summary)
     if is_main:
         print(f"{spec.name}: steps {start}..{config.num_steps}, validation EPE before training "
-              f"{summary['epe_before']:.3f}")
+              f"{summary['epe_before']:.3f}{_non_finite_note(summary.get('non_finite_before', 0))}")
 
     history: list = []
     speed = Throughput()
@@ -411,15 +443,21 @@ def train_and_evaluate(config, workdir: str | Path, until_step: int | None = Non
     if stop < config.num_steps:
         return summary
     after = validate(forward, _eval_variables(state), samples)
-    summary.update(epe_after=after["epe"], d1_after=after["d1"], steps=config.num_steps)
+    summary.update(epe_after=after["epe"], d1_after=after["d1"], non_finite_after=after["non_finite"],
+                   steps=config.num_steps)
     if writer:
         writer.add_scalar("validation/epe", after["epe"], config.num_steps)
         writer.add_scalar("validation/d1", after["d1"], config.num_steps)
         writer.close()
         write_json(summary_path, summary)
         print(f"validation EPE before training {summary['epe_before']:.3f}, after {after['epe']:.3f} "
-              f"(D1 {summary['d1_before']:.3f} -> {after['d1']:.3f}); workdir {workdir}")
+              f"(D1 {summary['d1_before']:.3f} -> {after['d1']:.3f}){_non_finite_note(after['non_finite'])}; "
+              f"workdir {workdir}")
     return summary
+
+
+def _non_finite_note(count: int) -> str:
+    return f" ({count} validation pixels predicted NaN or inf, each counted as an error of inf px)" if count else ""
 
 
 def _eval_variables(state: TrainState) -> dict:
