@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import re
 import sys
 from pathlib import Path
@@ -30,7 +29,7 @@ from jax import export as jax_export
 
 from selective_jax import files
 from selective_jax.errors import UserError
-from selective_jax.inference import PAD_MULTIPLE, load_model, pad_to_multiple, unpad
+from selective_jax.inference import PAD_MULTIPLE, load_model, pad_to_multiple, padding_multiple, unpad
 from selective_jax.predict import read_image
 
 FORMATS = ("stablehlo",)
@@ -49,11 +48,7 @@ class Artifact:
     multiple: int
 
 
-def padding_multiple(spec, config) -> int:
-    return math.lcm(PAD_MULTIPLE, spec.size_multiple(config))
-
-
-def test_mode_forward(spec, config, variables, iters: int):
+def embedded_forward(spec, config, variables, iters: int):
     """(left, right) -> disparity, the weights closed over (so they are embedded)."""
     model = spec.build(config)
     return jax.jit(lambda left, right: model.apply(variables, left, right, iters=iters, test_mode=True).astype(jnp.float32))
@@ -66,7 +61,7 @@ def export_stablehlo(spec, config, variables, size: tuple[int, int], iters: int)
     height, width = size
     if height % multiple or width % multiple or height <= 0 or width <= 0:
         raise ExportError(f"--size {height} {width} must be positive multiples of {multiple} (the caller pads)")
-    forward = test_mode_forward(spec, config, variables, iters)
+    forward = embedded_forward(spec, config, variables, iters)
     attempts = ((f"b, {multiple}*h, {multiple}*w, 3", True), (f"b, {height}, {width}, 3", False))
     failures = []
     for shape, symbolic in attempts:

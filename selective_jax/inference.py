@@ -48,6 +48,11 @@ class Padding:
     right: int
 
 
+def padding_multiple(spec: ModelSpec, config: Any) -> int:
+    """What a model's inputs are padded to: 32 and the model's own size multiple."""
+    return math.lcm(PAD_MULTIPLE, spec.size_multiple(config))
+
+
 def padding_for(height: int, width: int, multiple: int = PAD_MULTIPLE) -> Padding:
     """The official evaluation's padding: up to the next multiple, half on each side,
     the odd pixel at the bottom and at the right."""
@@ -173,7 +178,7 @@ class Forward:
         self.config = config
         self.iters = tuple(sorted(set(iters)))
         self.attention = attention
-        self.multiple = math.lcm(PAD_MULTIPLE, spec.size_multiple(config))
+        self.multiple = padding_multiple(spec, config)
         self._model = spec.build(config)
         self._compiled: dict[tuple[tuple[int, ...], str], Any] = {}
         self.compile_seconds: dict[str, float] = {}

@@ -177,14 +177,14 @@ def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> 
 
     rows += _grad_rows("grad/", arrays, grads, spec)
     if adapter.refinement is not None and "refine_train_loss" in arrays:
-        rows += _refinement_train_rows(adapter, model, params, others, batch, spec, arrays)
+        rows += _refinement_train_rows(adapter, model, params, others, batch, spec, config, arrays)
     return rows
 
 
-def _refinement_train_rows(adapter, model, params, others, batch, spec: ModelSpec, arrays) -> list[Row]:
+def _refinement_train_rows(adapter, model, params, others, batch, spec: ModelSpec, config, arrays) -> list[Row]:
     """DLNR's refinement trained alone on ``-disp_gt``: the mean |error| over the loss's
     valid pixels, and its gradients."""
-    mask = valid_mask(batch["disp"], batch["valid"], spec.loss_max_disp(spec.config()))
+    mask = valid_mask(batch["disp"], batch["valid"], spec.loss_max_disp(config))
 
     def loss_fn(params):
         refined = adapter.refinement(model, {"params": params, **others}, -batch["disp"], batch["image1"], batch["image2"])

@@ -19,6 +19,7 @@ import numpy as np
 from selective_jax.errors import ConfigError
 from selective_jax.models.config import compute_dtype
 from selective_jax.parts.normalization_refinement import NormalizationRefinement
+from selective_jax.parts.refinement import normalize_image
 from selective_jax.training.loss import sequence_loss
 
 # The official train_stereo.py arguments each code base's model reads (others are accepted
@@ -61,6 +62,10 @@ def config_fields(arch: Mapping[str, Any], names: tuple[str, ...], family: str) 
 # ------------------------------------------------------------------------ state_dict names
 
 
+# Official residual blocks register one norm as both ``norm3`` and ``downsample.1``.
+_NORM3_ALIAS = (r"\.downsample\.1\.", ".norm3.")
+
+
 @dataclasses.dataclass(frozen=True)
 class CheckpointKeys:
     """How one code base's ``state_dict`` keys map onto the port's variables.
@@ -80,13 +85,24 @@ class CheckpointKeys:
     module_prefixes: Mapping[str, tuple[str, ...]] = dataclasses.field(
         default_factory=lambda: {"update_block": ("refinement", "update_block")}
     )
-    key_renames: tuple[tuple[str, str], ...] = ((r"\.downsample\.1\.", ".norm3."),)
+    key_renames: tuple[tuple[str, str], ...] = (_NORM3_ALIAS,)
     transposed_convs: tuple[str, ...] = ()
     unused_prefixes: Callable[[Any], tuple[str, ...]] = lambda config: ()
     verbatim_leaves: tuple[str, ...] = ()
 
     def is_transposed_conv(self, module_path: str) -> bool:
         return any(re.fullmatch(pattern, module_path) for pattern in self.transposed_convs)
+
+
+def _one_eighth_base_renames(unit: str) -> tuple[tuple[str, str], ...]:
+    """RAFT-Stereo (``gru``) and DLNR (``lstm``) name their units after a 1/8 base
+    (``<unit>08`` runs at 1/4 with n_downsample 2) and their head after optical flow;
+    applied in order, each name moves once onto the port's level names."""
+    levels = (("08", "04"), ("16", "08"), ("32", "16"))
+    return (
+        *((rf"^update_block\.{unit}{old}\.", f"update_block.gru{new}.") for old, new in levels),
+        (r"^update_block\.flow_head\.", "update_block.disp_head."),
+    )
 
 
 def _selective_raft_unused(config) -> tuple[str, ...]:
@@ -120,20 +136,12 @@ def _igev_unused(config, *, builds_every_gru: bool) -> tuple[str, ...]:
 SELECTIVE_RAFT_KEYS = CheckpointKeys(unused_prefixes=_selective_raft_unused)
 
 RAFT_STEREO_KEYS = CheckpointKeys(
-    key_renames=(
-        (r"\.downsample\.1\.", ".norm3."),
-        # RAFT-Stereo names its GRUs after a 1/8 base (gru08 runs at 1/4 with n_downsample
-        # 2) and its head after optical flow; applied in order, each name moves once.
-        (r"^update_block\.gru08\.", "update_block.gru04."),
-        (r"^update_block\.gru16\.", "update_block.gru08."),
-        (r"^update_block\.gru32\.", "update_block.gru16."),
-        (r"^update_block\.flow_head\.", "update_block.disp_head."),
-    ),
+    key_renames=(_NORM3_ALIAS, *_one_eighth_base_renames("gru")),
     unused_prefixes=_raft_stereo_unused,
 )
 
 _IGEV_RENAMES = (
-    (r"\.downsample\.1\.", ".norm3."),
+    _NORM3_ALIAS,
     # The shared context encoder names its heads by RAFT-Stereo's levels, one step
     # coarser than IGEV's (applied in this order, each name moves once).
     (r"^cnet\.outputs16\.", "cnet.outputs32."),
@@ -173,7 +181,7 @@ def _dlnr_unused(config) -> tuple[str, ...]:
 
 DLNR_KEYS = CheckpointKeys(
     key_renames=(
-        (r"\.downsample\.1\.", ".norm3."),
+        _NORM3_ALIAS,
         # The extractor registers its context heads twice (outputsNN lists hold the same
         # modules); both names land on one Flax module.
         (r"^extractor\.outputs04\.0\.", "extractor.decoder_level1."),
@@ -186,11 +194,7 @@ DLNR_KEYS = CheckpointKeys(
         (r"\.patch_embed\.proj\.", ".patch_embed."),
         (r"\.body\.0\.", "."),
         (r"\.(norm[12])\.body\.", r".\1."),
-        # LSTMs named after a 1/8 base like RAFT-Stereo's GRUs (applied in order).
-        (r"^update_block\.lstm08\.", "update_block.gru04."),
-        (r"^update_block\.lstm16\.", "update_block.gru08."),
-        (r"^update_block\.lstm32\.", "update_block.gru16."),
-        (r"^update_block\.flow_head\.", "update_block.disp_head."),
+        *_one_eighth_base_renames("lstm"),
     ),
     transposed_convs=(r"normalizationRefinement\.deconv[1-4][ab]\.conv1\.conv",),
     unused_prefixes=_dlnr_unused,
@@ -308,12 +312,8 @@ def _dlnr_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarr
 def _dlnr_refinement(model, variables, disp, image1, image2) -> jax.Array:
     own = {collection: tree["normalizationRefinement"] for collection, tree in variables.items()}
     module = NormalizationRefinement(compute_dtype(model.config.dtype))
-
-    def normalize(image):
-        return 2 * (image / 255.0) - 1.0
-
     # The official sign: the input and the output are negative disparities.
-    return disp - module.apply(own, -disp, normalize(image1), normalize(image2))
+    return disp - module.apply(own, -disp, normalize_image(image1), normalize_image(image2))
 
 
 def _igev_forward(model, variables, image1, image2, iters) -> dict[str, np.ndarray]:

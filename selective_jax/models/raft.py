@@ -78,10 +78,20 @@ def refine_final(refinement: nn.Module, disp: jax.Array, image1: jax.Array, imag
     """DLNR's last step, as released: where the whole batch's prediction is positive (the
     official ``disp.max() < 0`` in its negative convention), ``disp + refinement(disp)``
     (the refinement returns a whole disparity, added to its input); else ``disp``.
-    Returns the final prediction and whether the refinement fired."""
+    Returns the final prediction and whether the refinement fired. A conditional, so a
+    forward whose refinement does not fire does not run the full-resolution hourglass;
+    initialisation runs it unconditionally, to build its variables."""
     fired = jnp.min(disp) > 0
-    refined = disp + refinement(disp, image1, image2).astype(disp.dtype)
-    return jnp.where(fired, refined, disp), fired
+
+    def refined(module, disp):
+        return disp + module(disp, image1, image2).astype(disp.dtype)
+
+    def kept(module, disp):
+        return disp
+
+    if refinement.is_initializing():
+        return refined(refinement, disp), fired
+    return nn.cond(fired, refined, kept, refinement, disp), fired
 
 
 class RAFTStereo(nn.Module):

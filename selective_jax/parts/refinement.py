@@ -98,5 +98,10 @@ def prepare_stereo_pair(
     check_stereo_pair(image1, image2, multiple)
     if iters < 1:
         raise ValueError(f"iters must be at least 1, got {iters}")
+    return normalize_image(image1, dtype), normalize_image(image2, dtype)
+
+
+def normalize_image(image: jax.Array, dtype=jnp.float32) -> jax.Array:
+    """[0, 255] -> [-1, 1], the official ``2 * (image / 255) - 1``, computed in at least float32."""
     real = jnp.promote_types(dtype, jnp.float32)
-    return tuple((2 * (jnp.asarray(image, real) / 255.0) - 1.0).astype(dtype) for image in (image1, image2))
+    return (2 * (jnp.asarray(image, real) / 255.0) - 1.0).astype(dtype)
