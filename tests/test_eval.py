@@ -231,10 +231,12 @@ def test_edge_split_counts_edges_and_non_edges_apart():
 # ---------------------------------------------------------------------------- forward
 
 
-def random_variables(config, seed=0):
-    """Random weights (kernels ~ N(0, 1 / fan_in)), unit norm scales and variances."""
+def random_variables(config, seed=0, model="selective_raft"):
+    """Random weights (kernels ~ N(0, 1 / fan_in)), unit norm scales and variances, drawn
+    on the host from ``model``'s traced variable shapes (compiling an init costs more than
+    the steps the tests run)."""
     rng = np.random.default_rng(seed)
-    shapes = traverse_util.flatten_dict(dict(get_model_spec("selective_raft").variable_shapes(config)))
+    shapes = traverse_util.flatten_dict(dict(get_model_spec(model).variable_shapes(config)))
     variables = {}
     for path, shape in shapes.items():
         if path[-1] == "kernel":

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import subprocess
@@ -21,6 +20,7 @@ from selective_jax.errors import ConfigError
 from selective_jax.models.registry import get_model_spec
 from selective_jax.training import trainer as training
 from selective_jax.training.loss import sequence_loss
+from tests.test_eval import random_variables
 
 SELECTIVE_RAFT = get_model_spec("selective_raft")
 
@@ -84,13 +84,11 @@ TINY_ARCH = {
 }
 
 
-@functools.lru_cache
 def _tiny_variables(model: str, config) -> dict:
-    """Initial variables as host arrays: compiling IGEV's init takes ~35 s, and a host copy
-    is never deleted by a step that donates the state built from it."""
-    image = jnp.zeros((1, 32, 64, 3))
-    network = get_model_spec(model).build(config)
-    return jax.device_get(jax.jit(lambda: network.init(jax.random.PRNGKey(0), image, image, iters=1))())
+    """Initial variables drawn on the host from the model's variable shapes (traced, not
+    compiled: compiling IGEV's init takes ~35 s, longer than the step these tests check);
+    a host copy is never deleted by a step that donates the state built from it."""
+    return random_variables(config, model=model)
 
 
 def _tiny_trainer(train_iters: int = 2, model: str = "selective_raft", mesh=None, **options):
@@ -165,16 +163,12 @@ def test_non_finite_step_freezes_the_state_and_names_the_step(tmp_path):
         training._stop_if_non_finite(state, Manager(), tmp_path)
 
 
-def _run(script: str, env_extra: dict | None = None, cache_dir: Path | None = None) -> str:
-    """Run ``script`` in a fresh Python process; ``cache_dir`` shares compiled programs
-    between such processes (JAX's persistent compilation cache) to save compile time."""
+def _run(script: str, env_extra: dict | None = None) -> str:
+    """Run ``script`` in a fresh Python process. It inherits the session's persistent
+    compilation cache (``tests/conftest.py``): the runs below compile the same programs,
+    and the tiny model's init (its costliest compile, ~35 s) is the one ``test_reliability``
+    compiles for the same architecture."""
     env = dict(os.environ, **(env_extra or {}))
-    if cache_dir is not None:
-        env.update(
-            JAX_COMPILATION_CACHE_DIR=str(cache_dir),
-            JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-            JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-        )
     result = subprocess.run(
         [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
     )
@@ -182,11 +176,14 @@ def _run(script: str, env_extra: dict | None = None, cache_dir: Path | None = No
     return result.stdout
 
 
-def _one_step_on_one_and_two_devices(model: str, dtype: str = "float32") -> dict:
+def _one_step_on_one_and_two_devices(model: str, dtype: str = "float32", train_iters: int = 2) -> dict:
     """Gaps between one training step (the real optimizer) on a 1-device and a 2-device
-    mesh, measured in a fresh process with 2 fake CPU devices."""
+    mesh, measured in a fresh process with 2 fake CPU devices. One pair per device: each
+    device's batch statistics then differ from the global batch's. The two programs are
+    compiled side by side (XLA compiles without the GIL), then each runs once."""
     script = f"""
 import json, jax, numpy as np
+from concurrent.futures import ThreadPoolExecutor
 jax.config.update("jax_enable_x64", {dtype == "float64"})
 from jax.sharding import Mesh
 from tests.test_training import _tiny_trainer, _synthetic_batch
@@ -194,16 +191,21 @@ assert jax.device_count() == 2, jax.devices()
 leaves = lambda tree: [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(tree)]
 cast = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x, {dtype!r}), tree)
 gap = lambda a, b: max([float(np.max(np.abs(x - y))) for x, y in zip(a, b)] or [0.0])
-out = {{}}
+runs = {{}}
 for n in (1, 2):
-    trainer, state = _tiny_trainer(model={model!r}, dtype={dtype!r}, mesh=Mesh(np.asarray(jax.devices()[:n]), ("data",)))
+    trainer, state = _tiny_trainer({train_iters}, model={model!r}, dtype={dtype!r}, mesh=Mesh(np.asarray(jax.devices()[:n]), ("data",)))
     state = state.replace(params=cast(state.params), batch_stats=cast(state.batch_stats),
                           opt_state=state.tx.init(cast(state.params)))
     initial_stats = leaves(state.batch_stats)  # copied now: the step donates the state
     state = trainer.replicate(state)
-    batch = trainer.global_batch(_synthetic_batch(3, batch_size=4))
+    batch = trainer.global_batch(_synthetic_batch(3, batch_size=2))
     assert len(batch["left"].sharding.device_set) == n
-    state, metrics = trainer.step(state, batch)
+    runs[n] = (trainer.step.lower(state, batch), state, batch)
+with ThreadPoolExecutor(2) as pool:
+    compiled = dict(zip(runs, pool.map(lambda n: runs[n][0].compile(), runs)))
+out = {{}}
+for n, (_, state, batch) in runs.items():
+    state, metrics = compiled[n](state, batch)
     assert jax.tree_util.tree_leaves(state.params)[0].dtype == {dtype!r}
     out[n] = (float(metrics["loss"]), leaves(state.params), leaves(state.batch_stats))
 print(json.dumps({{"loss": out[1][0], "loss_gap": abs(out[1][0] - out[2][0]),
@@ -227,8 +229,10 @@ def test_igev_step_on_two_devices_equals_one_device_in_float64():
     global batch, not from each device's half: the running averages and the step must
     not depend on the mesh. In float64: at this tiny size IGEV's float32 gradient carries
     ~2.5% rounding error (float64 sharded vs unsharded: 1.8e-14), which AdamW's first step,
-    about lr * sign(gradient), turns into 2 * lr parameter differences."""
-    gaps = _one_step_on_one_and_two_devices("selective_igev", "float64")
+    about lr * sign(gradient), turns into 2 * lr parameter differences. One recurrent
+    iteration: the batch norms sit before the recurrence, and each unrolled iteration
+    adds to a compile that dominates the test."""
+    gaps = _one_step_on_one_and_two_devices("selective_igev", "float64", train_iters=1)
     assert gaps["loss"] > 0
     assert gaps["loss_gap"] <= 1e-10 * gaps["loss"]
     assert gaps["param_gap"] <= 1e-8
@@ -251,7 +255,10 @@ config.data.crop_size = (32, 64)
 config.validation.num_pairs = 1
 config.validation.height = 32
 config.validation.width = 64
+config.batch_size = 2
 config.arch.corr_radius = 2
+config.arch.n_gru_layers = 1
+config.arch.corr_levels = 1
 """
 
 
@@ -264,16 +271,15 @@ state = training.restore_variables(WORKDIR, training.initial_variables(
     training.get_model_spec(config.model), training.model_config_from(training.get_model_spec(config.model), config), config))
 np.savez(WORKDIR / "params.npz", *[np.asarray(x) for x in jax.tree_util.tree_leaves(state["params"])])
 """
-    cache = tmp_path / "compilation_cache"
     _run(base + f"from pathlib import Path\nWORKDIR = Path({str(straight)!r})\n"
-         "training.train_and_evaluate(config, WORKDIR)\n" + dump, cache_dir=cache)
+         "training.train_and_evaluate(config, WORKDIR)\n" + dump)
     # First process: stops after 3 steps (as if killed right after its checkpoint).
     _run(base + f"from pathlib import Path\nWORKDIR = Path({str(resumed)!r})\n"
-         "training.train_and_evaluate(config, WORKDIR, until_step=3)\n", cache_dir=cache)
+         "training.train_and_evaluate(config, WORKDIR, until_step=3)\n")
     assert sorted(p.name for p in (resumed / "checkpoints").iterdir() if p.name.isdigit()) == ["2", "3"]
     # A fresh process on the same workdir resumes at step 3 and finishes.
     _run(base + f"from pathlib import Path\nWORKDIR = Path({str(resumed)!r})\n"
-         "training.train_and_evaluate(config, WORKDIR)\n" + dump, cache_dir=cache)
+         "training.train_and_evaluate(config, WORKDIR)\n" + dump)
     with np.load(straight / "params.npz") as a, np.load(resumed / "params.npz") as b:
         assert a.files == b.files
         for key in a.files:
@@ -283,9 +289,13 @@ np.savez(WORKDIR / "params.npz", *[np.asarray(x) for x in jax.tree_util.tree_lea
 
 
 def test_smoke_config_halves_the_validation_error(tmp_path):
-    """The embedded default (``python train.py``) learns: held-out EPE at least halves."""
-    summary = training.train_and_evaluate(smoke.get_config(), tmp_path / "smoke")
-    assert summary["steps"] == smoke.get_config().num_steps
+    """The embedded default (``python train.py``: its network, data, batch and validation)
+    learns: held-out EPE at least halves, here in 60 of its 150 steps (6.57 -> 2.58 px
+    measured) with one checkpoint; the steps were most of this test's time."""
+    config = smoke.get_config()
+    config.num_steps = config.checkpoint_every = 60
+    summary = training.train_and_evaluate(config, tmp_path / "smoke")
+    assert summary["steps"] == 60
     assert summary["epe_after"] <= 0.5 * summary["epe_before"], summary
     assert json.loads((tmp_path / "smoke" / "config.json").read_text())["model"] == "selective_raft"
 
