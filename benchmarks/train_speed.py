@@ -1,10 +1,11 @@
 """Training-step speed and peak host memory, per model, with and without remat.
 
     python benchmarks/train_speed.py --size 320 736 --batch 2 --iters 22 --steps 2
-    python benchmarks/train_speed.py --batch 1 --unroll --remat off --warmup 0 --steps 1  # CPU
+    python benchmarks/train_speed.py --batch 1 --remat off --warmup 0 --steps 1  # CPU
 
-On XLA:CPU the rolled scan's step takes about an hour at full size (convolution
-gradients inside loops, jax-ml/jax#12868); --unroll avoids that but needs more memory.
+--unroll auto (the default configuration) unrolls the iterations on CPU, where the rolled
+scan's step takes about an hour at full size (convolution gradients inside loops,
+jax-ml/jax#12868); --unroll off measures the rolled scan, on for unrolled everywhere.
 
 Each configuration runs in its own process so that its peak resident memory (from
 getrusage) is its own. Beside it, "XLA plan" is the compiled step's own figure
@@ -28,7 +29,7 @@ from selective_jax.training import trainer as trainer_lib
 from selective_jax.models import get_model_spec
 model, remat, unroll, h, w, batch, iters, warmup, steps = sys.argv[1:10]
 spec = get_model_spec(model)
-config = spec.config(remat=remat == "1", unroll_iterations=unroll == "1")
+config = spec.config(remat=remat == "1", unroll_iterations={"auto": None, "on": True, "off": False}[unroll])
 schedule = trainer_lib.onecycle_schedule(2e-4, 1000)
 trainer = trainer_lib.Trainer(spec, config, int(iters), schedule)
 size = spec.size_multiple(config) * 2
@@ -72,16 +73,15 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2, help="timed steps")
     parser.add_argument("--warmup", type=int, default=1, help="untimed steps after compilation")
     parser.add_argument("--remat", choices=("both", "off", "on"), default="both")
-    parser.add_argument(
-        "--unroll", action="store_true", help="unroll the iterations where the model can (faster on CPU)"
-    )
+    parser.add_argument("--unroll", choices=("auto", "on", "off"), default="auto",
+                        help="unroll the iterations: the default configuration's choice (on CPU), always, never")
     args = parser.parse_args()
     baseline = None
     print(f"{'model':<16} {'remat':<6} {'s/step':>9} {'steps/s':>9} {'ratio':>7} {'compile s':>10} "
           f"{'XLA plan GiB':>13} {'peak RSS GiB':>13}")
     for model in args.models:
         for remat in {"both": (False, True), "off": (False,), "on": (True,)}[args.remat]:
-            command = [sys.executable, "-c", CHILD, model, str(int(remat)), str(int(args.unroll)),
+            command = [sys.executable, "-c", CHILD, model, str(int(remat)), args.unroll,
                        *map(str, args.size), str(args.batch), str(args.iters),
                        str(args.warmup), str(args.steps)]
             result = subprocess.run(command, capture_output=True, text=True)

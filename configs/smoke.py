@@ -24,7 +24,6 @@ def get_config(model: str = "selective_raft"):
             "corr_radius": 3,
             "encoder_dims": (32, 48, 64),
             "feature_dim": 64,
-            "unroll_iterations": True,  # XLA:CPU is slow on convolutions inside loops
         },
     )
     config.batch_size = 4

@@ -64,7 +64,7 @@ from tqdm import tqdm
 from selective_jax import files, metrics
 from selective_jax.data.readers import build_dataset
 from selective_jax.errors import UserError
-from selective_jax.inference import Forward, load_model, pad_to_multiple, unpad
+from selective_jax.inference import Forward, load_model, pad_to_multiple, prefer_memory_scheduler, unpad
 from selective_jax.models.registry import MODELS
 
 DATASETS = ("sceneflow", "kitti2012", "kitti2015", "eth3d", "middlebury")
@@ -560,6 +560,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    prefer_memory_scheduler()  # full-resolution Middlebury fits in half the memory
     try:
         args = build_parser().parse_args(argv)
         if args.limit is not None and args.limit < 1:

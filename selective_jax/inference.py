@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 import warnings
 from pathlib import Path
@@ -33,6 +34,24 @@ from selective_jax.errors import CheckpointError, ConfigError, UserError
 from selective_jax.models.registry import ModelSpec, get_model_spec
 
 PAD_MULTIPLE = 32  # the official evaluation and demo pad to multiples of 32
+
+
+MEMORY_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+
+def prefer_memory_scheduler() -> None:
+    """Ask XLA:CPU for its memory-minimising scheduler instead of the default
+    concurrency-optimised one, unless ``XLA_FLAGS`` already chooses. XLA's plan of a
+    full-resolution Middlebury forward (1984x2880, 4 iterations) drops from 12.5 to 6.9
+    GiB (Selective-RAFT) and from 9.3 to 8.0 GiB (Selective-IGEV, max_disp 768); at
+    384x512 both schedules plan the same memory (Selective-IGEV: identical outputs).
+
+    XLA reads ``XLA_FLAGS`` once, when JAX starts its backend, and ignores this option
+    per compilation (jax 0.10.2), so the command-line tools call this first; the flag
+    means nothing to other backends. ``benchmarks/forward_memory.py`` prints the plans."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {MEMORY_SCHEDULER_FLAG}".strip()
 
 
 # ---------------------------------------------------------------------------- padding

@@ -8,6 +8,13 @@ Command line (``selective-jax-predict`` is the same)::
     python -m selective_jax.predict --checkpoint demo.msgpack --example motorcycle \\
         --outputs color attention
 
+    python -m selective_jax.predict --backend onnxruntime --onnx selective_igev.onnx \\
+        --left 'scenes/*/im0.png' --right 'scenes/*/im1.png' --outputs color pfm
+
+``--backend onnxruntime`` runs a file of ``python -m selective_jax.export --format onnx``
+(its model, iterations, batch and padded size fixed at export) through onnxruntime's CPU
+provider instead of the JAX model, with the same inputs, padding, outputs and metrics.
+
 Images of any size are padded to a multiple of 32 by edge replication, split evenly
 between the two sides with the odd pixel at the bottom and right (the official
 evaluation's ``InputPadder``, mode ``sintel``, ``divis_by=32``), predicted, and cropped
@@ -51,7 +58,7 @@ from selective_jax import files, metrics, visualize
 from selective_jax.convert import convert_state_dict, save_checkpoint
 from selective_jax.data import frame_io
 from selective_jax.errors import DatasetError, UserError
-from selective_jax.inference import Forward, Padding, load_model, pad_to_multiple, unpad
+from selective_jax.inference import Forward, Padding, load_model, pad_to_multiple, prefer_memory_scheduler, unpad
 from selective_jax.models.registry import MODELS, ModelSpec, get_model_spec
 
 OUTPUT_KINDS = ("color", "npy", "pfm", "kitti", "attention")
@@ -570,7 +577,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a converted checkpoint (.msgpack, from python -m selective_jax.convert) or an official .pth (needs torch)")
     model.add_argument("--model", choices=sorted(MODELS),
                        help="the registered model; read from a converted checkpoint, told from an official .pth's keys")
-    model.add_argument("--iters", type=int, default=32, help="refinement iterations (default 32, the official evaluation's)")
+    model.add_argument("--iters", type=int, help="refinement iterations (default 32, the official evaluation's; "
+                       "an ONNX file's are fixed at export)")
     model.add_argument("--max-disp", type=int, metavar="PX",
                        help="the IGEV family: range of its geometry encoding volume (config max_disp; default the checkpoint's, 192). "
                             "The RAFT family has no such limit and ignores it for prediction. For both, the default colour range "
@@ -578,6 +586,10 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
                        help="compute dtype (weights stay float32; coordinates and correlation run in float32)")
     model.add_argument("--batch-size", type=int, default=1, help="pairs per batch (consecutive pairs of one padded size)")
+    model.add_argument("--backend", choices=("jax", "onnxruntime"), default="jax",
+                       help="jax (the model from --checkpoint) or onnxruntime (CPU): run the --onnx file")
+    model.add_argument("--onnx", metavar="FILE", help="with --backend onnxruntime: a file written by "
+                       "python -m selective_jax.export --format onnx (its model, iterations and size are fixed)")
     output = parser.add_argument_group("output")
     output.add_argument("--output-dir", default="predictions", help="where outputs go, one folder per kind (default: predictions)")
     output.add_argument("--outputs", nargs="+", choices=OUTPUT_KINDS, default=["color"], metavar="KIND",
@@ -595,7 +607,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check_arguments(args: argparse.Namespace) -> None:
-    if args.checkpoint is None:
+    if args.backend == "onnxruntime":
+        _check_onnx_arguments(args)
+    elif args.onnx:
+        raise PredictError("--onnx FILE runs with --backend onnxruntime; add it (or give --checkpoint for the JAX model)")
+    elif args.checkpoint is None:
         raise PredictError("--checkpoint is required (a converted .msgpack or an official .pth; "
                            "--make-demo-checkpoint PATH writes a random-weighted one to try the command)")
     if args.example and (args.left or args.right or args.gt):
@@ -615,7 +631,33 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise PredictError(f"--max-disp must be positive, got {args.max_disp}")
 
 
+def _check_onnx_arguments(args: argparse.Namespace) -> None:
+    if not args.onnx:
+        raise PredictError("--backend onnxruntime runs an exported file: give --onnx FILE "
+                           "(python -m selective_jax.export --format onnx writes one)")
+    fixed = [flag for flag, given in (("--checkpoint", args.checkpoint), ("--model", args.model),
+                                      ("--max-disp", args.max_disp), ("--precision", args.precision != "float32"))
+             if given]
+    if fixed:
+        raise PredictError(f"{', '.join(fixed)}: an ONNX file has its model, weights, range and precision fixed at "
+                           "export; leave them out with --backend onnxruntime")
+    if "attention" in args.outputs:
+        raise PredictError("--outputs attention: an ONNX file returns the disparity only; use the JAX backend")
+
+
+def load_onnx_predictor(path: str | Path, iters: int | None = None):
+    """An :class:`~selective_jax.export.OnnxPredictor` for ``--backend onnxruntime``."""
+    from selective_jax.export import OnnxPredictor  # onnxruntime: only for this backend
+
+    predictor = OnnxPredictor(path)
+    if iters is not None and iters != predictor.iters:
+        raise PredictError(f"--iters {iters}: {path} runs {predictor.iters} iterations, fixed at export; "
+                           f"leave out --iters or export again with --iters {iters}")
+    return predictor
+
+
 def main(argv: list[str] | None = None) -> int:
+    prefer_memory_scheduler()  # full-resolution pairs fit in half the memory
     args = build_parser().parse_args(argv)
     try:
         if args.make_demo_checkpoint:
@@ -625,21 +667,26 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         _check_arguments(args)
         pairs = example_pairs(args.example) if args.example else pairs_from_files(args.left, args.right, args.gt)
-        predictor = load_predictor(
-            args.checkpoint, args.model, args.iters, args.precision, args.max_disp,
-            attention="attention" in args.outputs,
-        )
+        if args.backend == "onnxruntime":
+            predictor = load_onnx_predictor(args.onnx, args.iters)
+            name, iters, precision = predictor.name, predictor.iters, f"{predictor.precision}, onnxruntime"
+        else:
+            predictor = load_predictor(
+                args.checkpoint, args.model, 32 if args.iters is None else args.iters, args.precision, args.max_disp,
+                attention="attention" in args.outputs,
+            )
+            name, iters, precision = predictor.spec.name, predictor.iters, args.precision
         color_range = tuple(args.color_range) if args.color_range else (
             (0.0, float(args.max_disp)) if args.max_disp else None
         )
-        levels = level_names(predictor)
+        levels = level_names(predictor) if predictor.attention else []
         existing = existing_outputs(pairs, args.output_dir, args.outputs, levels)
         if existing and not args.overwrite:
             raise PredictError(
                 f"{len(existing)} output file{'s' * (len(existing) != 1)} exist already, e.g. {existing[0]}: "
                 "pass --overwrite to replace them, or choose another --output-dir"
             )
-        print(f"{predictor.spec.name}, {args.iters} iterations, {args.precision}: "
+        print(f"{name}, {iters} iterations, {precision}: "
               f"{len(pairs)} pair{'s' * (len(pairs) != 1)} -> {args.output_dir}")
         scores, non_finite = [], []
         for result in predict_pairs(predictor, pairs, args.batch_size):

@@ -1,14 +1,20 @@
 """Export: the serialized StableHLO forward of a converted official checkpoint gives the
-official final disparity, for any batch size, run from the artifact alone."""
+official final disparity, for any batch size, run from the artifact alone; so does its
+ONNX file run by onnxruntime, through the prediction command."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
 from selective_jax import export, parity, predict
+from selective_jax.data import frame_io
+from selective_jax.models.registry import get_model_spec
+from selective_jax.parts.conv_blocks import ConvTranspose
 from tests.test_eval import write_rgb
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -69,3 +75,148 @@ def test_bad_export_requests_get_one_line(igev_artifact, tmp_path, capsys):
         assert export.main(argv) == 2
         assert message in capsys.readouterr().err
     assert not (tmp_path / "a").exists()
+
+
+# ------------------------------------------------------------------------------ ONNX
+# ONNX export needs the onnx extra and jax2onnx (README, Install); CI installs both.
+
+
+def _export_onnx(folder: Path, model: str, *extra: str) -> tuple[Path, parity.Fixture, Path]:
+    checkpoint = predict.make_demo_checkpoint(folder / f"{model}.msgpack", model)
+    fixture = parity.Fixture.load(FIXTURES / f"{model}.json")
+    height, width = fixture.meta["size"]
+    onnx_file = folder / f"{model}.onnx"
+    assert export.main(["--checkpoint", str(checkpoint), "--size", str(height), str(width), "--iters",
+                        str(fixture.meta["iters"]), "--format", "onnx", "--output", str(onnx_file), *extra]) == 0
+    return onnx_file, fixture, checkpoint
+
+
+@pytest.fixture(scope="module")
+def raft_onnx(tmp_path_factory):
+    """Selective-RAFT with the fixture's parameters as an ONNX file (batch 1)."""
+    return _export_onnx(tmp_path_factory.mktemp("onnx"), "selective_raft")
+
+
+@pytest.fixture(scope="module")
+def igev_onnx(tmp_path_factory):
+    return _export_onnx(tmp_path_factory.mktemp("onnx"), "selective_igev")
+
+
+def _official(fixture: parity.Fixture) -> np.ndarray:
+    """The fixture's final disparity, positive (the RAFT family's official output is negative)."""
+    sign = -1.0 if fixture.meta["model"] in ("selective_raft", "raft_stereo", "dlnr") else 1.0
+    return sign * fixture.arrays["disp_up"][-1]
+
+
+def _within_parity(disparity: np.ndarray, official: np.ndarray) -> float:
+    error = float(np.max(np.abs(disparity - official)))
+    assert error <= parity.FORWARD_TOL * max(1.0, float(np.max(np.abs(official)))), error
+    return error
+
+
+def test_onnx_file_of_selective_igev_gives_the_official_disparity(igev_onnx):
+    onnx_file, fixture, _ = igev_onnx
+    runner = export.OnnxPredictor(onnx_file)
+    assert (runner.name, runner.iters, runner.precision, runner.batch) == ("selective_igev", fixture.meta["iters"], "float32", 1)
+    left, right = (fixture.arrays[k][None] for k in ("image1", "image2"))
+    disparity, maps = runner.run_padded(left, right)
+    assert maps == () and disparity.shape == (1, *fixture.meta["size"])
+    _within_parity(disparity[0], _official(fixture))
+
+
+def test_predict_runs_an_onnx_file_with_outputs_and_metrics(raft_onnx, tmp_path, capsys):
+    """``predict --backend onnxruntime``: the official disparity, its outputs, the metrics
+    against a ground truth, and more pairs than the file's batch (run one by one)."""
+    onnx_file, fixture, _ = raft_onnx
+    official = _official(fixture)
+    image1, image2 = fixture.arrays["image1"], fixture.arrays["image2"]
+    write_rgb(tmp_path / "left" / "a.png", image1)
+    write_rgb(tmp_path / "right" / "a.png", image2)
+    write_rgb(tmp_path / "left" / "b.png", image2[:, ::-1].copy())  # the mirrored pair: right becomes left
+    write_rgb(tmp_path / "right" / "b.png", image1[:, ::-1].copy())
+    (tmp_path / "gt").mkdir()
+    for name, gt in (("a", official), ("b", official[:, ::-1])):
+        frame_io.write_pfm(str(tmp_path / "gt" / f"{name}.pfm"), np.ascontiguousarray(gt, np.float32))
+    out = tmp_path / "out"
+    assert predict.main(["--backend", "onnxruntime", "--onnx", str(onnx_file), "--left", str(tmp_path / "left/*.png"),
+                         "--right", str(tmp_path / "right/*.png"), "--gt", str(tmp_path / "gt/*.pfm"),
+                         "--batch-size", "2", "--outputs", "npy", "color", "--output-dir", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"selective_raft, {fixture.meta['iters']} iterations, float32, onnxruntime: 2 pairs" in printed
+    assert "mean of 2 pairs" in printed and "EPE" in printed
+    disparity = np.load(out / "npy" / "a.npy")
+    _within_parity(disparity, official)
+    assert (out / "color" / "a.png").is_file() and (out / "npy" / "b.npy").is_file()
+    assert not np.allclose(np.load(out / "npy" / "b.npy"), disparity)  # a different scene, not the batch filler
+
+
+def test_the_onnx_lowerings_keep_the_parameters_and_the_outputs():
+    """The export's lowerings read the same parameter tree as the default ones; the
+    lax.scan iterations give the nn.scan's every-iteration outputs, and the 2D-sliced 3D
+    transposed conv the 3D one's (the end-to-end parity of both is the ONNX tests')."""
+    spec = get_model_spec("selective_raft")
+    config = spec.config(hidden_dim=32, encoder_dims=(16, 16, 32), feature_dim=32, n_gru_layers=2, corr_levels=2)
+    lowered = export.onnx_config(spec, config)
+    assert lowered.iteration_lowering == "lax_scan"
+    assert jax.tree_util.tree_map(lambda s: (s.shape, s.dtype), spec.variable_shapes(config)) == \
+        jax.tree_util.tree_map(lambda s: (s.shape, s.dtype), spec.variable_shapes(lowered))
+    rng = np.random.default_rng(0)
+    left = rng.uniform(0, 255, (1, 64, 128, 3)).astype(np.float32)
+    right = np.roll(left, -3, axis=2)
+    variables = spec.init(config)
+    scanned, looped = (_training_outputs(spec.build(c), variables, left, right) for c in (config, lowered))
+    assert scanned.shape == (3, 1, 64, 128)
+    np.testing.assert_array_equal(np.asarray(looped), np.asarray(scanned))
+
+    volume = jax.numpy.asarray(rng.normal(size=(1, 6, 5, 7, 8)), jax.numpy.float32)
+    native, sliced = (ConvTranspose(4, 4, 2, 1, ndim=3, depth_sliced=flag) for flag in (False, True))
+    weights = native.init(jax.random.PRNGKey(0), volume)
+    expected = native.apply(weights, volume)
+    np.testing.assert_allclose(sliced.apply(weights, volume), expected, rtol=0, atol=1e-5 * float(np.abs(expected).max()))
+
+
+def _training_outputs(model, variables, left, right):
+    return jax.jit(lambda v: model.apply(v, left, right, iters=3)["disp_preds"])(variables)
+
+
+def test_bad_onnx_requests_get_one_line(raft_onnx, tmp_path, capsys, monkeypatch):
+    onnx_file, fixture, checkpoint = raft_onnx
+    size = [str(n) for n in fixture.meta["size"]]
+    export_cases = [
+        (["--precision", "bfloat16"], "onnxruntime's CPU provider has no bfloat16 Conv"),
+        (["--batch", "0"], "--batch must be at least 1, got 0: an ONNX file has a fixed batch size"),
+    ]
+    for extra, message in export_cases:
+        argv = ["--checkpoint", str(checkpoint), "--size", *size, "--format", "onnx", "--output", str(tmp_path / "x.onnx")]
+        assert export.main(argv + extra) == 2
+        assert message in capsys.readouterr().err
+    assert export.main(["--checkpoint", str(checkpoint), "--size", *size, "--batch", "2",
+                        "--output", str(tmp_path / "x.stablehlo")]) == 2
+    assert "--batch is for --format onnx" in capsys.readouterr().err
+    assert export.main(["--run", str(onnx_file), "--left", "a.png", "--right", "b.png"]) == 2
+    assert "--backend onnxruntime --onnx FILE" in capsys.readouterr().err
+    assert not (tmp_path / "x.onnx").exists()
+
+    image1, image2 = fixture.arrays["image1"], fixture.arrays["image2"]
+    for name, image in (("l", image1), ("r", image2), ("wl", np.tile(image1, (1, 2, 1))), ("wr", np.tile(image2, (1, 2, 1)))):
+        write_rgb(tmp_path / f"{name}.png", image)
+    pair = ["--left", str(tmp_path / "l.png"), "--right", str(tmp_path / "r.png"), "--output-dir", str(tmp_path / "out")]
+    wider = ["--left", str(tmp_path / "wl.png"), "--right", str(tmp_path / "wr.png"), "--output-dir", str(tmp_path / "out")]
+    onnx = ["--backend", "onnxruntime", "--onnx", str(onnx_file)]
+    predict_cases = [
+        (["--backend", "onnxruntime", *pair], "give --onnx FILE"),
+        (["--onnx", str(onnx_file), *pair], "--onnx FILE runs with --backend onnxruntime"),
+        ([*onnx, "--checkpoint", str(checkpoint), *pair], "--checkpoint: an ONNX file has its model, weights"),
+        ([*onnx, "--iters", "3", *pair], f"runs {fixture.meta['iters']} iterations, fixed at export"),
+        ([*onnx, "--outputs", "attention", *pair], "an ONNX file returns the disparity only"),
+        (["--backend", "onnxruntime", "--onnx", str(checkpoint), *pair], "onnxruntime cannot load it"),
+        ([*onnx, *wider], f"this ONNX file takes {size[0]}x{size[1]} images (after padding to 32)"),
+    ]
+    for argv, message in predict_cases:
+        assert predict.main(argv) == 2, argv
+        assert message in capsys.readouterr().err
+
+    monkeypatch.setitem(sys.modules, "jax2onnx", None)  # as if not installed
+    assert export.main(["--checkpoint", str(checkpoint), "--size", *size, "--format", "onnx",
+                        "--output", str(tmp_path / "x.onnx")]) == 2
+    assert "pip install --no-deps jax2onnx==0.17.1" in capsys.readouterr().err

@@ -18,7 +18,10 @@ from selective_jax.errors import ConfigError
 from selective_jax.models.config import IGEVConfig
 from selective_jax.models.igev import IGEVStereo
 from selective_jax.models.registry import get_model_spec
+from selective_jax.parts.aggregation import group_correlation_volume
 from selective_jax.parts.conv_blocks import BatchNorm3d, ConvTranspose
+from selective_jax.parts.correlation import lookup_row
+from selective_jax.parts.geometry import lookup_disparity_axis
 from selective_jax.parts.mobilenet import FEATURE_GROUPS
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_igev.json"
@@ -221,3 +224,29 @@ def test_batch_norm_3d_trains_like_pytorch():
     np.testing.assert_allclose(state["batch_stats"]["var"], 0.9 + 0.1 * var * n / (n - 1), rtol=1e-5)
     eval_y = layer.apply(variables, jnp.asarray(x, jnp.float32))
     np.testing.assert_allclose(np.asarray(eval_y), x / np.sqrt(1 + 1e-5) * 2 + 0.5, rtol=1e-5)
+
+
+def test_group_correlation_volume_is_the_official_loop_also_past_the_width():
+    """The official ``build_gwc_volume`` loop in numpy, 12 disparities over 10 columns:
+    the planes at d >= the width are zero."""
+    rng = np.random.default_rng(3)
+    left, right = (rng.standard_normal((2, 3, 10, 16)).astype(np.float32) for _ in range(2))
+    expected = np.zeros((2, 12, 3, 10, 4), np.float32)
+    grouped_left, grouped_right = left.reshape(2, 3, 10, 4, 4), right.reshape(2, 3, 10, 4, 4)
+    for d in range(10):
+        expected[:, d, :, d:] = (grouped_left[:, :, d:] * grouped_right[:, :, : 10 - d]).mean(-1)
+    volume = group_correlation_volume(jnp.asarray(left), jnp.asarray(right), 12, 4)
+    np.testing.assert_allclose(np.asarray(volume), expected, atol=1e-6)
+
+
+def test_geometry_lookup_along_the_disparity_axis_equals_the_row_lookup():
+    """The geometry volume stays (B, D, H, W, C); its taps equal ``lookup_row`` on the
+    transposed (B, H, W, C, D) copy, inside, across the ends and outside the range."""
+    rng = np.random.default_rng(4)
+    volume = jnp.asarray(rng.standard_normal((2, 12, 3, 5, 8)), jnp.float32)
+    disp = jnp.asarray(rng.uniform(-6.0, 18.0, (2, 3, 5)), jnp.float32)
+    taps = lookup_disparity_axis(volume, disp, 4)
+    expected = lookup_row(jnp.transpose(volume, (0, 2, 3, 4, 1)), disp[..., None], 4)
+    assert taps.shape == (2, 3, 5, 8, 9)
+    np.testing.assert_allclose(np.asarray(taps), np.asarray(expected), atol=1e-6)
+    assert float(jnp.max(jnp.abs(taps))) > 0.1  # not all outside the range

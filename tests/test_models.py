@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import jax
@@ -204,11 +205,34 @@ def test_contrary_equals_attention_fusion_with_kernels_and_branches_swapped():
         ("selective_raft", {"large_cell": "gru"}, "large_cell must be one of"),
         ("selective_raft", {"hiden_dim": 64}, "no architecture option 'hiden_dim'"),
         ("raft_stereo", {"context_norm": "layer"}, "context_norm must be one of"),
+        ("selective_igev", {"unroll_iterations": "yes"}, "unroll_iterations must be true, false or null"),
     ],
 )
 def test_slot_combinations_that_do_not_compose_are_refused(model, fields, message):
     with pytest.raises(ConfigError, match=message):
         get_model_spec(model).config(**fields)
+
+
+@pytest.mark.parametrize("name", ["selective_raft", "selective_igev", "dlnr"])
+def test_the_training_step_unrolls_on_cpu_unless_the_config_says(name):
+    spec = get_model_spec(name)
+    assert spec.config().unroll_iterations is None  # the rolled scan, outside training
+    assert trainer.training_model_config(spec.config()).unroll_iterations is (jax.default_backend() == "cpu")
+    step_model = trainer.Trainer(spec, spec.config(), 4, trainer.onecycle_schedule(2e-4, 1000)).model
+    assert step_model.config.unroll_iterations is (jax.default_backend() == "cpu")
+    for choice in (True, False):
+        assert trainer.training_model_config(spec.config(unroll_iterations=choice)).unroll_iterations is choice
+
+
+def test_the_tools_ask_for_the_memory_scheduler_unless_xla_flags_choose(monkeypatch):
+    from selective_jax.inference import MEMORY_SCHEDULER_FLAG, prefer_memory_scheduler
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_thunk_runtime=true")
+    prefer_memory_scheduler()
+    assert os.environ["XLA_FLAGS"] == f"--xla_cpu_use_thunk_runtime=true {MEMORY_SCHEDULER_FLAG}"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=true")
+    prefer_memory_scheduler()
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_concurrency_optimized_scheduler=true"
 
 
 # ------------------------------------------------------------------ baselines' options

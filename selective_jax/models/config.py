@@ -58,6 +58,8 @@ CONTEXT_NORMS = ("batch", "instance", "group", "none")
 ENCODERS = ("residual", "transformer")
 FINAL_REFINEMENTS = ("none", "normalization")
 CORR_IMPLEMENTATIONS = ("reg", "alt")
+ITERATION_LOWERINGS = ("scan", "lax_scan")
+DECONV3D_LOWERINGS = ("conv3d", "conv2d")
 
 
 def compute_dtype(name: str):
@@ -93,10 +95,19 @@ class IterativeConfig:
         from 25.8 to 9.3 GiB (Selective-RAFT) and 29.0 to 13.6 GiB (Selective-IGEV)
         with a rolled scan; unrolled, XLA's scheduler keeps the recomputed activations
         alive and the plan stays where it was.
-      unroll_iterations: compile the refinement scan fully unrolled. XLA:CPU runs
-        convolutions inside loop bodies, and their gradients, many times slower
-        than outside (jax-ml/jax#12868); unrolling restores CPU speed at the cost of
-        compile time linear in the iteration count. Leave off on accelerators.
+      unroll_iterations: compile the refinement scan fully unrolled (True), rolled
+        (False), or None: rolled, except in the training step on CPU, which unrolls.
+        XLA:CPU runs convolution gradients inside loop bodies many times slower than
+        outside (jax-ml/jax#12868; a Selective-RAFT step at 320x736 took over an hour
+        rolled against 117 s unrolled), while a rolled forward is as fast and compiles
+        in a time independent of the iteration count. Unrolling costs compile time
+        linear in the iteration count; accelerators need it nowhere.
+      iteration_lowering: how the refinement iterations are traced: "scan" (Flax's
+        ``nn.scan``, the default) or "lax_scan", a plain ``jax.lax.scan`` applying the
+        same step to its variables (the same parameters and outputs, but the steps'
+        intermediates are not collected). The ONNX export sets "lax_scan": jax2onnx
+        traces with a patched ``jnp.shape`` that nn.scan cannot take, and converts a
+        ``lax.scan`` to one ONNX ``Loop`` (``selective_jax.export``).
     """
 
 
@@ -115,9 +126,12 @@ class IterativeConfig:
     slow_fast_gru: bool = False
     dtype: str = "float32"
     remat: bool = False
-    unroll_iterations: bool = False
+    unroll_iterations: bool | None = None
+    iteration_lowering: str = "scan"
 
     def __post_init__(self):
+        if self.unroll_iterations not in (None, True, False):
+            raise ConfigError(f"unroll_iterations must be true, false or null, got {self.unroll_iterations!r}")
         if not 1 <= self.n_gru_layers <= 3:
             raise ConfigError(f"n_gru_layers must be 1, 2 or 3, got {self.n_gru_layers}")
         if self.corr_levels < 1 or self.corr_radius < 0:
@@ -130,6 +144,7 @@ class IterativeConfig:
         _choice(self, "small_cell", CELLS)
         _choice(self, "large_cell", CELLS)
         _choice(self, "fusion", FUSIONS)
+        _choice(self, "iteration_lowering", ITERATION_LOWERINGS)
         for name in ("small_kernel_size", "large_kernel_size"):
             if getattr(self, name) < 1 or getattr(self, name) % 2 != 1:
                 raise ConfigError(f"{name} must be a positive odd number, got {getattr(self, name)}")
@@ -302,6 +317,10 @@ class IGEVConfig(IterativeConfig):
         validity bound.
       mask_feature_scale: factor on the update block's 32-channel mask features
         (Selective-IGEV 0.25, to balance gradients as RAFT's mask; IGEV-Stereo 1).
+      deconv3d_lowering: how the cost aggregation's 3D transposed convs trace their
+        stride-1 phase convolutions: "conv3d" (the default) or "conv2d", each as a sum of
+        2D convolutions over its depth taps (the same products summed in another order).
+        The ONNX export sets "conv2d": jax2onnx converts no ``lax`` 3D convolution.
     """
 
 
@@ -310,6 +329,7 @@ class IGEVConfig(IterativeConfig):
     n_downsample: int = 2
     max_disp: int = 192
     mask_feature_scale: float = 0.25
+    deconv3d_lowering: str = "conv3d"
 
     def __post_init__(self):
         # JSON and argparse give lists; the frozen config keeps a hashable tuple.
@@ -331,3 +351,4 @@ class IGEVConfig(IterativeConfig):
             )
         if self.max_disp < 32 or self.max_disp % 32:
             raise ConfigError(f"max_disp must be a positive multiple of 32, got {self.max_disp}")
+        _choice(self, "deconv3d_lowering", DECONV3D_LOWERINGS)

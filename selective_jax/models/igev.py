@@ -118,7 +118,9 @@ class IGEVStereo(nn.Module):
             volume.astype(dtype), train
         )
         volume = FeatureAttention(GWC_GROUPS, dtype, name="corr_feature_att")(volume, features_left[0])
-        geo_volume = Hourglass(GWC_GROUPS, dtype, name="cost_agg")(volume, features_left, train)
+        geo_volume = Hourglass(GWC_GROUPS, dtype, cfg.deconv3d_lowering == "conv2d", name="cost_agg")(
+            volume, features_left, train
+        )
         logits = conv(1, kernel_size=3, use_bias=False, ndim=3, dtype=dtype, name="classifier")(geo_volume)
         init_disp = disparity_regression(logits[..., 0].astype(real))
         for name, value in (

@@ -140,10 +140,12 @@ class RAFTStereo(nn.Module):
             levels, trunk = context_network(images, context_batch=batch)
             return levels, feature_head(trunk, "conv2")
         levels, _ = context_network(images[:batch])
-        features = FeatureEncoder(
+        feature_network = FeatureEncoder(
             output_dim=cfg.feature_dim, n_downsample=cfg.n_downsample, dtype=dtype, widths=cfg.encoder_dims, name="fnet"
-        )(images)
-        return levels, features
+        )
+        # One view at a time: its norms are per sample, so this is the official batched
+        # call, with half the peak memory (full-resolution 64-channel maps at n_downsample 2).
+        return levels, jnp.concatenate([feature_network(images[:batch]), feature_network(images[batch:])])
 
     @nn.compact
     def __call__(

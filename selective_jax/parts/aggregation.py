@@ -39,13 +39,19 @@ def group_correlation_volume(left: jax.Array, right: jax.Array, num_disparities:
     shape = (batch, height, width, groups, channels // groups)
     left = left.astype(real).reshape(shape)
     right = right.astype(real).reshape(shape)
-    planes = []
-    for d in range(num_disparities):
-        # right(x - d), zero where x < d; written without comparing d with the width, so
-        # that the width may be symbolic (jax.export)
-        shifted = jnp.pad(right, ((0, 0), (0, 0), (d, 0), (0, 0), (0, 0)))[:, :, :width]
-        planes.append(jnp.mean(left * shifted, axis=-1))
-    return jnp.stack(planes, axis=1)
+    # right(x - d), zero where x < d: one copy of right padded with D - 1 zero columns,
+    # sliced per disparity in a loop, so that one shifted copy is alive at a time (XLA
+    # materialises every slice of an unrolled version before the products: 26 GiB at
+    # full Middlebury resolution). Nothing compares d with the width, which may be
+    # symbolic (jax.export); remat keeps the slices out of the gradient's residuals.
+    padded = jnp.pad(right, ((0, 0), (0, 0), (num_disparities - 1, 0), (0, 0), (0, 0)))
+
+    @jax.checkpoint
+    def plane(d: jax.Array) -> jax.Array:
+        shifted = jax.lax.dynamic_slice_in_dim(padded, num_disparities - 1 - d, width, axis=2)
+        return jnp.mean(left * shifted, axis=-1)
+
+    return jnp.moveaxis(jax.lax.map(plane, jnp.arange(num_disparities)), 0, 1)
 
 
 def disparity_regression(logits: jax.Array) -> jax.Array:
@@ -63,10 +69,12 @@ class Hourglass(nn.Module):
     ``BasicConv`` concatenated with the skip, three ``BasicConv`` (1x1x1, 3x3x3,
     3x3x3) and a feature attention, twice; then a plain transposed conv to 8 channels
     (no norm, no activation). Every 3D batch norm is trained with batch statistics.
+    ``depth_sliced``: the transposed convs' (:class:`~selective_jax.parts.conv_blocks.ConvTranspose`).
     """
 
     in_channels: int = 8
     dtype: Dtype = jnp.float32
+    depth_sliced: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, features: Sequence[jax.Array], train: bool = False) -> jax.Array:
@@ -75,7 +83,7 @@ class Hourglass(nn.Module):
         def conv3d(y, out, name, kernel=3, stride=1, deconv=False):
             return BasicConv(
                 out, kernel_size=kernel, stride=stride, padding=kernel // 2 if not deconv else 1, norm="batch",
-                deconv=deconv, ndim=3, dtype=self.dtype, name=name,
+                deconv=deconv, ndim=3, dtype=self.dtype, depth_sliced=self.depth_sliced, name=name,
             )(y, train)
 
         def attend(y, feature, name):
@@ -103,5 +111,5 @@ class Hourglass(nn.Module):
         # The official conv1_up builds a BatchNorm3d but applies neither it nor an activation.
         return BasicConv(
             8, kernel_size=4, stride=2, padding=1, norm="none", deconv=True, ndim=3, activation=False,
-            dtype=self.dtype, name="conv1_up",
+            dtype=self.dtype, depth_sliced=self.depth_sliced, name="conv1_up",
         )(conv1)

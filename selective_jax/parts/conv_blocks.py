@@ -42,6 +42,11 @@ class ConvTranspose(nn.Module):
     input pixels, interleaved: the same sums as the dilated form without multiplying
     the inserted zeros, and without input-dilated convolutions, which XLA:CPU runs
     on a slow path.
+
+    ``depth_sliced`` (3D only): each phase's 3D convolution as the sum, over the
+    kernel's depth taps, of 2D convolutions with the depth folded into the batch: the
+    same products summed in another order, for the ONNX export (jax2onnx converts no
+    ``lax`` 3D convolution).
     """
 
     features: int
@@ -51,6 +56,7 @@ class ConvTranspose(nn.Module):
     use_bias: bool = True
     ndim: int = 2
     dtype: Dtype = jnp.float32
+    depth_sliced: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -88,10 +94,13 @@ class ConvTranspose(nn.Module):
                 for r, m in zip(phase, per_phase)
             )
             sub_kernel = kernel[tuple(slice(first_tap[r], None, s) for r in phase)]
-            outputs.append(
-                jax.lax.conv_general_dilated(x[(slice(None), *window)], sub_kernel, (1,) * nd, "VALID",
-                                             dimension_numbers=numbers)
-            )
+            if self.depth_sliced and nd == 3:
+                outputs.append(_depth_sliced_conv3d(x[(slice(None), *window)], sub_kernel))
+            else:
+                outputs.append(
+                    jax.lax.conv_general_dilated(x[(slice(None), *window)], sub_kernel, (1,) * nd, "VALID",
+                                                 dimension_numbers=numbers)
+                )
         # (s**nd, B, *m, C) -> (B, m0, s, m1, s, ..., C) -> (B, s*m0, s*m1, ..., C)
         batch, channels = x.shape[0], self.features
         y = jnp.stack(outputs).reshape((s,) * nd + (batch, *per_phase, channels))
@@ -100,6 +109,19 @@ class ConvTranspose(nn.Module):
         if self.use_bias:
             y = y + self.param("bias", nn.initializers.zeros, (channels,), jnp.float32).astype(self.dtype)
         return y
+
+
+def _depth_sliced_conv3d(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """A stride-1 VALID 3D convolution (NDHWC, DHWIO) as the sum over the kernel's depth
+    taps of 2D convolutions of the depth-shifted input, its depth folded into the batch."""
+    batch, depth, height, width, channels = x.shape
+    out_depth = depth - kernel.shape[0] + 1
+    total = None
+    for tap in range(kernel.shape[0]):
+        planes = x[:, tap:tap + out_depth].reshape(batch * out_depth, height, width, channels)
+        y = jax.lax.conv_general_dilated(planes, kernel[tap], (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        total = y if total is None else total + y
+    return total.reshape(batch, out_depth, *total.shape[1:])
 
 
 def conv_transpose(
@@ -111,10 +133,11 @@ def conv_transpose(
     use_bias: bool = True,
     ndim: int = 2,
     dtype: Dtype = jnp.float32,
+    depth_sliced: bool = False,
     name: str | None = None,
 ) -> ConvTranspose:
     """A :class:`ConvTranspose`, with the argument order of :func:`layers.conv`."""
-    return ConvTranspose(features, kernel_size, stride, padding, use_bias, ndim, dtype, name=name)
+    return ConvTranspose(features, kernel_size, stride, padding, use_bias, ndim, dtype, depth_sliced, name=name)
 
 
 def _channel_mean(x: jax.Array) -> jax.Array:
@@ -199,7 +222,8 @@ class BasicConv(nn.Module):
 
     ``norm``: "batch" (BatchNorm2d frozen, BatchNorm3d trained as the official
     training does), "instance" or "none"; ``ndim`` 2 or 3; ``negative_slope`` 0 is a
-    ReLU (DLNR's ``BasicConv``).
+    ReLU (DLNR's ``BasicConv``); ``depth_sliced``: a 3D transposed conv's
+    (:class:`ConvTranspose`).
     """
 
     features: int
@@ -213,6 +237,7 @@ class BasicConv(nn.Module):
     dilation: int = 1
     negative_slope: float = LEAKY_SLOPE
     dtype: Dtype = jnp.float32
+    depth_sliced: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
@@ -220,7 +245,7 @@ class BasicConv(nn.Module):
             raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
         options = dict(kernel_size=self.kernel_size, stride=self.stride, padding=self.padding, use_bias=False, ndim=self.ndim)
         if self.deconv:
-            x = conv_transpose(self.features, **options, dtype=self.dtype, name="conv")(x)
+            x = conv_transpose(self.features, **options, dtype=self.dtype, depth_sliced=self.depth_sliced, name="conv")(x)
         else:
             x = conv(self.features, **options, dilation=self.dilation, dtype=self.dtype, name="conv")(x)
         if self.norm == "instance":

@@ -36,22 +36,24 @@ def correlation_volume(fmap1: jax.Array, fmap2: jax.Array) -> jax.Array:
     return corr / jnp.sqrt(jnp.asarray(fmap1.shape[-1], dtype))
 
 
-def pool_last_axis(volume: jax.Array) -> jax.Array:
-    """Average pairs along the last axis, dropping an odd last element (floor mode)."""
-    width = volume.shape[-1] // 2
-    if width == 0:
+def pool_pairs(volume: jax.Array, axis: int = -1) -> jax.Array:
+    """Average pairs along ``axis``, dropping an odd last element (floor mode)."""
+    axis = axis % volume.ndim
+    length = volume.shape[axis] // 2
+    if length == 0:
         raise ValueError(
             "the correlation pyramid ran out of width: use fewer corr_levels or wider images"
         )
-    pairs = volume[..., : 2 * width].reshape(*volume.shape[:-1], width, 2)
-    return pairs.mean(axis=-1)
+    pairs = jax.lax.slice_in_dim(volume, 0, 2 * length, axis=axis)
+    pairs = pairs.reshape(*volume.shape[:axis], length, 2, *volume.shape[axis + 1:])
+    return pairs.mean(axis=axis + 1)
 
 
 def correlation_pyramid(volume: jax.Array, num_levels: int) -> tuple[jax.Array, ...]:
     """``num_levels`` volumes, each half as wide in the last axis as the one before."""
     levels = [volume]
     for _ in range(num_levels - 1):
-        levels.append(pool_last_axis(levels[-1]))
+        levels.append(pool_pairs(levels[-1]))
     return tuple(levels)
 
 

@@ -1,10 +1,12 @@
 """The combined geometry encoding volume (IGEV Sec. 3.3; official ``core/geometry.py``).
 
-Two pyramids, each pooled by 2 along its last axis per level (``avg_pool2d`` [1, 2],
-floor mode):
+Two pyramids, each pooled by 2 along its disparity (or right-column) axis per level
+(``avg_pool2d`` [1, 2], floor mode):
 
 * the geometry encoding volume (the hourglass output), per pixel C = 8 channels over
-  max_disp / 4 disparities, looked up at the current disparity d;
+  max_disp / 4 disparities, looked up at the current disparity d; kept in the
+  hourglass's (B, D, H, W, C) layout, since a transposed copy of it would be the largest
+  buffer of a full-resolution forward (2 GiB at Middlebury's 1984x2880, max_disp 768);
 * the all-pairs correlation of the 1/4 descriptors (a plain dot product, not divided
   by sqrt(C) as in RAFT), per pixel over every right-image column, looked up at the
   match x - d.
@@ -22,11 +24,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from selective_jax.parts.correlation import lookup_row, pool_last_axis
+from selective_jax.parts.correlation import lookup_row, pool_pairs
 
 
 class CombinedGeometryVolume(NamedTuple):
-    """geometry[i]: (B, H, W, C, D / 2**i); correlation[i]: (B, H, W, W / 2**i).
+    """geometry[i]: (B, D / 2**i, H, W, C); correlation[i]: (B, H, W, W / 2**i).
 
     The IGEV family's cost volume; the refinement state is the (positive) disparity."""
 
@@ -55,12 +57,27 @@ def combined_geometry_volume(
 ) -> CombinedGeometryVolume:
     """Both pyramids. geo_volume is the hourglass output (B, D, H, W, C)."""
     real = jnp.promote_types(geo_volume.dtype, jnp.float32)
-    geometry = [jnp.transpose(geo_volume.astype(real), (0, 2, 3, 4, 1))]
+    geometry = [geo_volume.astype(real)]
     correlation = [all_pairs_correlation(match_left, match_right)]
     for _ in range(num_levels - 1):
-        geometry.append(pool_last_axis(geometry[-1]))
-        correlation.append(pool_last_axis(correlation[-1]))
+        geometry.append(pool_pairs(geometry[-1], axis=1))
+        correlation.append(pool_pairs(correlation[-1]))
     return CombinedGeometryVolume(tuple(geometry), tuple(correlation))
+
+
+def lookup_disparity_axis(geometry: jax.Array, disp: jax.Array, radius: int) -> jax.Array:
+    """:func:`~selective_jax.parts.correlation.lookup_row` along the disparity axis of a
+    (B, D, H, W, C) volume: the C channels at ``disp + d`` for d in -radius..radius,
+    linearly, zeros outside. disp (B, H, W) -> (B, H, W, C, 2r+1)."""
+    length = geometry.shape[1]
+    x0 = jnp.floor(disp)
+    weight = (disp - x0)[..., None, None]
+    offsets = jnp.arange(-radius, radius + 2, dtype=jnp.int32)[:, None, None]
+    index = x0.astype(jnp.int32)[:, None] + offsets  # (B, 2r+2, H, W)
+    inside = (index >= 0) & (index < length)
+    values = jnp.take_along_axis(geometry, jnp.clip(index, 0, length - 1)[..., None], axis=1)
+    values = jnp.moveaxis(jnp.where(inside[..., None], values, 0.0), 1, -1)  # (B, H, W, C, 2r+2)
+    return values[..., :-1] * (1.0 - weight) + values[..., 1:] * weight
 
 
 def lookup_geometry(volume: CombinedGeometryVolume, disp: jax.Array, radius: int) -> jax.Array:
@@ -70,7 +87,7 @@ def lookup_geometry(volume: CombinedGeometryVolume, disp: jax.Array, radius: int
     features = []
     for i, (geometry, correlation) in enumerate(zip(volume.geometry, volume.correlation)):
         scale = 2.0**i
-        taps = lookup_row(geometry, (disp / scale)[..., None], radius)  # (B, H, W, C, 2r+1)
+        taps = lookup_disparity_axis(geometry, disp / scale, radius)
         features.append(taps.reshape(batch, height, width, -1))
         features.append(lookup_row(correlation, match_x / scale, radius))
     return jnp.concatenate(features, axis=-1)

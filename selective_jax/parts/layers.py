@@ -107,14 +107,12 @@ def group_norm(groups: int, *, dtype: Dtype = jnp.float32, name: str | None = No
 def avg_pool(
     x: jax.Array, window: int, stride: int, padding: int = 0
 ) -> jax.Array:
-    """``F.avg_pool2d`` with ``count_include_pad=True`` (its default), NHWC."""
-    return nn.avg_pool(
-        x,
-        (window, window),
-        strides=(stride, stride),
-        padding=((padding, padding), (padding, padding)),
-        count_include_pad=True,
-    )
+    """``F.avg_pool2d`` with ``count_include_pad=True`` (its default), NHWC: the window
+    sum over zero padding divided by the window size, as ``nn.avg_pool`` computes it
+    (written out: jax2onnx replaces ``nn.avg_pool`` by one that takes no explicit padding)."""
+    pads = ((0, 0), (padding, padding), (padding, padding), (0, 0))
+    summed = jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, window, window, 1), (1, stride, stride, 1), pads)
+    return summed / (window * window)
 
 
 def _align_corners_axis(x: jax.Array, axis: int, size: int) -> jax.Array:

@@ -7,10 +7,15 @@ the match coordinate, RAFT; :class:`~selective_jax.parts.geometry.CombinedGeomet
 the disparity, IGEV): it provides ``lookup(state, radius)``, ``displacement(state)`` (what
 the motion encoder sees) and ``disparity_sign``. The iterations are an ``nn.scan`` with
 shared parameters; the state is cut from the gradient at the start of each one, as the
-official ``coords1.detach()`` / ``disp.detach()``.
+official ``coords1.detach()`` / ``disp.detach()``. ``config.iteration_lowering``
+"lax_scan" runs the same step as a plain ``jax.lax.scan`` over its variables instead (the
+same parameters and outputs), for tracers that Flax's lifted scan does not take (the ONNX
+export: jax2onnx patches ``jnp.shape``, which nn.scan needs concrete).
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import flax.linen as nn
 import jax
@@ -52,15 +57,56 @@ class RefinementStep(nn.Module):
         return (net, state, mask), None if self.test_mode else (state, mask)
 
 
-def refinement_scan(config, iters: int) -> type[nn.Module]:
+class _FunctionalScan:
+    """nn.scan's calling convention, ``(carry, *broadcast) -> (carry, stacked outputs)``,
+    as a ``jax.lax.scan`` whose body applies the step, unbound, to the bound step's
+    variables: the same parameters (at the step's path, where nn.scan keeps them too),
+    no lifted transform. Initialisation calls the bound step once to build them."""
+
+    def __init__(self, step: nn.Module, length: int, remat: bool, unroll: bool):
+        self.step, self.length, self.remat, self.unroll = step, length, remat, unroll
+
+    def __call__(self, carry, *broadcast):
+        first = None
+        length = self.length
+        if self.step.is_initializing():
+            carry, first = self.step(carry, *broadcast)
+            length -= 1
+            if not length:
+                return carry, None if first is None else jax.tree_util.tree_map(lambda x: x[None], first)
+        variables = {name: tree for name, tree in self.step.variables.items() if name != "intermediates"}
+        unbound = self.step.clone(parent=None, name=None)
+
+        def body(carry, _):
+            return unbound.apply(variables, carry, *broadcast)
+
+        if self.remat:
+            body = jax.checkpoint(body, prevent_cse=self.unroll)
+        carry, outputs = jax.lax.scan(body, carry, None, length=length, unroll=length if self.unroll else 1)
+        if first is not None:
+            outputs = jax.tree_util.tree_map(lambda x, xs: jnp.concatenate([x[None], xs]), first, outputs)
+        return carry, outputs
+
+
+def refinement_scan(config, iters: int) -> Callable[..., Callable]:
     """:class:`RefinementStep` iterated ``iters`` times with nn.scan: shared parameters,
     per-iteration intermediates, the context and the volume broadcast; ``config.remat``
-    and ``config.unroll_iterations`` choose rematerialisation and unrolling."""
+    and ``config.unroll_iterations`` choose rematerialisation and unrolling.
+
+    Called as the step's constructor; the result is called as the scan,
+    ``(carry, context, volume) -> (carry, per-iteration outputs)``. With
+    ``config.iteration_lowering`` "lax_scan" it is a ``jax.lax.scan`` over the step
+    applied to its variables (:class:`_FunctionalScan`): the same parameter tree and
+    outputs, remat and unrolling alike, but the steps' intermediates are not collected."""
+    if config.iteration_lowering == "lax_scan":
+        return lambda *args, **kwargs: _FunctionalScan(
+            RefinementStep(*args, **kwargs), iters, config.remat, bool(config.unroll_iterations)
+        )
     step = RefinementStep
     if config.remat:
         # Inside a rolled scan XLA cannot merge the recomputation with the forward
         # pass; unrolled it can, which would silently undo the remat.
-        step = nn.remat(step, prevent_cse=config.unroll_iterations)
+        step = nn.remat(step, prevent_cse=bool(config.unroll_iterations))
     return nn.scan(
         step,
         variable_broadcast="params",

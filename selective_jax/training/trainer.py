@@ -158,6 +158,15 @@ def train_step(
     return new_state, metrics
 
 
+def training_model_config(model_config: Any) -> Any:
+    """The architecture the training step compiles: ``unroll_iterations=None`` resolved
+    for the backend (unrolled on CPU, whose rolled-loop convolution gradients are slow;
+    see ``IterativeConfig``). The same parameters and arithmetic either way."""
+    if model_config.unroll_iterations is None:
+        return dataclasses.replace(model_config, unroll_iterations=jax.default_backend() == "cpu")
+    return model_config
+
+
 @dataclasses.dataclass
 class Trainer:
     """Holds the mesh, the shardings and the jitted step for one run."""
@@ -170,7 +179,7 @@ class Trainer:
     mesh: Mesh = None
 
     def __post_init__(self):
-        self.model = self.spec.build(self.model_config)
+        self.model = self.spec.build(training_model_config(self.model_config))
         if self.mesh is None:
             self.mesh = Mesh(np.asarray(jax.devices()), ("data",))
         self.replicated = NamedSharding(self.mesh, P())

@@ -1,0 +1,281 @@
+"""The port beside the official PyTorch code: forward, bfloat16, training step, full resolution.
+
+    python benchmarks/vs_official.py --official PATH            # every row (about 30 min on 2 cores)
+    python benchmarks/vs_official.py --official PATH --rows forward full --models selective_raft
+
+PATH is a checkout of github.com/Windsrain/Selective-Stereo (its ``Selective-RAFT`` and
+``Selective-IGEV`` folders). The official side needs ``torch`` and ``timm==0.5.4``
+(``pip install --no-deps timm==0.5.4``); torchvision is not needed: a stand-in satisfies
+timm's imports, and the ImageNet backbone is built without downloading its weights.
+
+Rows, each for Selective-RAFT and Selective-IGEV, random weights and random images
+(both take as long as trained ones), batch 1, both codes' default architecture:
+
+* ``forward``: test-mode forward, --size (384x512), --iters (32), float32, median of
+  --repeats timed calls after one untimed call (the port's compiles);
+* ``bf16``: the same in bfloat16: ``torch.autocast('cpu', torch.bfloat16)`` against the
+  port's ``dtype="bfloat16"`` (``--precision bfloat16``);
+* ``train``: one training step at --train-size (320x736), 22 iterations: forward, sequence loss,
+  backward, gradient clipping at 1.0, AdamW (the port: its jitted ``train_step``, in the
+  default configuration), median of --repeats steps after one untimed step;
+* ``full``: full-resolution Middlebury, --full-size (1984x2880), 4 iterations, IGEV max_disp 768, one
+  timed forward after the port's compilation.
+
+Every measurement runs in its own process, one after the other (``torch.set_num_threads``
+and XLA both get the machine's cores), so that its peak resident memory (getrusage) is
+its own; a failure (out of memory) is reported in its row. Check ``uptime`` first: on a
+loaded machine every time stretches, and only memory stays comparable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.abc
+import importlib.machinery
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURES = ROOT / "tests" / "fixtures"
+OFFICIAL_FOLDER = {"selective_raft": "Selective-RAFT", "selective_igev": "Selective-IGEV"}
+ROWS = ("forward", "bf16", "train", "full")
+TRAIN_ITERS, FULL_ITERS, FULL_MAX_DISP = 22, 4, 768
+
+
+def peak_rss_gib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def random_pair(height: int, width: int, seed: int = 0):
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    left = rng.integers(0, 256, (1, height, width, 3)).astype(np.float32)
+    return left, np.roll(left, -8, axis=2).copy()
+
+
+# ---- the official code ----------------------------------------------------------------
+
+
+class _Stub(type):
+    """Any attribute of a stand-in module or class is another stand-in class."""
+
+    def __getattr__(cls, name):
+        return _stand_in_attribute(name)
+
+
+def _stand_in_attribute(name: str):
+    if name.startswith("__"):  # __file__ and the like: absent, as inspect expects
+        raise AttributeError(name)
+    return _Stub(name, (), {})
+
+
+class _TorchvisionStandIn(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """``torchvision`` and its submodules as empty modules: timm 0.5.4 imports them at
+    import time for datasets and transforms that the stereo networks never use."""
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname == "torchvision" or fullname.startswith("torchvision."):
+            return importlib.machinery.ModuleSpec(fullname, self, is_package=True)
+        return None
+
+    def create_module(self, spec):
+        module = types.ModuleType(spec.name)
+        module.__path__ = []
+        module.__getattr__ = _stand_in_attribute
+        return module
+
+    def exec_module(self, module):
+        pass
+
+
+def official_model(name: str, checkout: Path, max_disp: int | None):
+    import torch
+
+    sys.meta_path.insert(0, _TorchvisionStandIn())
+    import timm
+
+    create_model = timm.create_model
+    timm.create_model = lambda *a, **k: create_model(*a, **{**k, "pretrained": False})
+    sys.path.insert(0, str(checkout / OFFICIAL_FOLDER[name]))
+    arch = dict(json.loads((FIXTURES / f"{name}.json").read_text())["meta"]["arch"])
+    if max_disp is not None:
+        arch["max_disp"] = max_disp
+    args = argparse.Namespace(**arch)
+    if name == "selective_raft":
+        from core.raft import RAFT as Network
+    else:
+        from core.igev_stereo import IGEVStereo as Network
+    torch.manual_seed(0)
+    return Network(args)
+
+
+def official_sequence_loss(predictions, target, gamma=0.9):
+    """The official exponentially weighted L1 over the iterations (validity all ones)."""
+    n = len(predictions)
+    return sum(gamma ** (n - i - 1) * (p - target).abs().mean() for i, p in enumerate(predictions))
+
+
+def run_official(name: str, row: str, checkout: Path, height: int, width: int, iters: int, repeats: int) -> dict:
+    import torch
+
+    torch.set_num_threads(os.cpu_count())
+    model = official_model(name, checkout, FULL_MAX_DISP if row == "full" and name == "selective_igev" else None)
+    left, right = (torch.from_numpy(a).permute(0, 3, 1, 2).contiguous() for a in random_pair(height, width))
+    times = []
+    if row == "train":
+        model.train()
+        model.freeze_bn()
+        optimizer = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-5, eps=1e-8)
+        target = torch.full((1, 1, height, width), 8.0)
+        for _ in range(repeats + 1):
+            start = time.perf_counter()
+            optimizer.zero_grad()
+            out = model(left, right, iters=iters)
+            predictions = list(out[1]) + [out[0]] if name == "selective_igev" else list(out)
+            predictions = [p if name == "selective_igev" else -p for p in predictions]
+            official_sequence_loss(predictions, target).backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            times.append(time.perf_counter() - start)
+    else:
+        model.eval()
+        autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=row == "bf16")
+        calls = 1 if row == "full" else repeats + 1
+        with torch.no_grad(), autocast:
+            for _ in range(calls):
+                start = time.perf_counter()
+                model(left, right, iters=iters, test_mode=True)
+                times.append(time.perf_counter() - start)
+    timed = times if row == "full" else times[1:]
+    return {"seconds": statistics.median(timed), "peak_gib": peak_rss_gib()}
+
+
+# ---- the port ----------------------------------------------------------------------------
+
+
+def run_port(name: str, row: str, height: int, width: int, iters: int, repeats: int) -> dict:
+    from selective_jax.inference import prefer_memory_scheduler
+
+    prefer_memory_scheduler()  # as the command-line tools do, before JAX starts its backend
+    import jax
+    import numpy as np
+
+    from selective_jax.inference import Forward
+    from selective_jax.models import get_model_spec
+
+    spec = get_model_spec(name)
+    overrides = {"dtype": "bfloat16"} if row == "bf16" else {}
+    if row == "full" and name == "selective_igev":
+        overrides["max_disp"] = FULL_MAX_DISP
+    config = spec.config(**overrides)
+    variables = spec.init(config)
+    left, right = random_pair(height, width)
+    start = time.perf_counter()
+    if row == "train":
+        from selective_jax.training import trainer as trainer_lib
+
+        schedule = trainer_lib.onecycle_schedule(2e-4, 1000)
+        trainer = trainer_lib.Trainer(spec, config, iters, schedule)
+        state = trainer.replicate(trainer_lib.create_train_state(trainer.model, variables, trainer_lib.make_optimizer(schedule)))
+        batch = trainer.global_batch({"left": left, "right": right, "disp": np.full(left.shape[:3], 8.0, np.float32),
+                                      "valid": np.ones(left.shape[:3], np.float32)})
+        step = trainer.step.lower(state, batch).compile()
+        compile_s = time.perf_counter() - start
+        times = []
+        for _ in range(repeats + 1):
+            start = time.perf_counter()
+            state, metrics = step(state, batch)
+            jax.block_until_ready(metrics)
+            times.append(time.perf_counter() - start)
+        timed = times[1:]
+    else:
+        forward = Forward(spec, config, iters)
+        forward.compile(variables, left.shape, left.dtype)
+        compile_s = time.perf_counter() - start
+        timed = [forward(variables, left, right).seconds for _ in range(1 if row == "full" else repeats + 1)]
+        timed = timed if row == "full" else timed[1:]
+    return {"seconds": statistics.median(timed), "peak_gib": peak_rss_gib(), "compile_s": compile_s}
+
+
+# ---- the table -------------------------------------------------------------------------
+
+
+def row_shape(row: str, args) -> tuple[int, int, int]:
+    if row == "train":
+        return (*args.train_size, TRAIN_ITERS)
+    if row == "full":
+        return (*args.full_size, FULL_ITERS)
+    return (*args.size, args.iters)
+
+
+def measure(side: str, name: str, row: str, args) -> dict:
+    command = [sys.executable, __file__, "--child", side, name, row, "--official", str(args.official),
+               "--size", *map(str, args.size), "--iters", str(args.iters), "--repeats", str(args.repeats),
+               "--train-size", *map(str, args.train_size), "--full-size", *map(str, args.full_size)]
+    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    lines = result.stdout.strip().splitlines()
+    if result.returncode or not lines:
+        reason = (result.stderr.strip().splitlines() or ["no output"])[-1]
+        return {"error": reason[:120], "peak_gib": float("nan")}
+    return json.loads(lines[-1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--official", type=Path, required=True, help="a checkout of Windsrain/Selective-Stereo")
+    parser.add_argument("--rows", nargs="+", choices=ROWS, default=list(ROWS))
+    parser.add_argument("--models", nargs="+", choices=tuple(OFFICIAL_FOLDER), default=list(OFFICIAL_FOLDER))
+    parser.add_argument("--size", type=int, nargs=2, default=(384, 512), metavar=("H", "W"))
+    parser.add_argument("--iters", type=int, default=32)
+    parser.add_argument("--train-size", type=int, nargs=2, default=(320, 736), metavar=("H", "W"))
+    parser.add_argument("--full-size", type=int, nargs=2, default=(1984, 2880), metavar=("H", "W"))
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--child", nargs=3, metavar=("SIDE", "MODEL", "ROW"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        side, name, row = args.child
+        height, width, iters = row_shape(row, args)
+        if side == "official":
+            figures = run_official(name, row, args.official, height, width, iters, args.repeats)
+        else:
+            figures = run_port(name, row, height, width, iters, args.repeats)
+        print(json.dumps(figures))
+        return 0
+    for name in args.models:
+        if not (args.official / OFFICIAL_FOLDER[name] / "core").is_dir():
+            parser.error(f"{args.official} has no {OFFICIAL_FOLDER[name]}/core: pass a checkout of Windsrain/Selective-Stereo")
+    import jax
+
+    print(f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} cores, jax {jax.__version__} "
+          f"({jax.devices()[0].platform}); times in s (median), peak resident memory in GiB")
+    print(f"{'row':<8} {'model':<15} {'size, iters':<14} {'official s':>10} {'GiB':>6} {'port s':>8} {'GiB':>6} "
+          f"{'time ratio':>10} {'memory ratio':>12} {'port compile s':>14}")
+    for row in args.rows:
+        for name in args.models:
+            height, width, iters = row_shape(row, args)
+            official = measure("official", name, row, args)
+            port = measure("port", name, row, args)
+            cells = []
+            for figures in (official, port):
+                cells.append(f"{'failed':>10} {'':>6}" if "error" in figures else
+                             f"{figures['seconds']:10.2f} {figures['peak_gib']:6.2f}")
+            ratios = (f"{port['seconds'] / official['seconds']:10.2f}x {port['peak_gib'] / official['peak_gib']:11.2f}x"
+                      if "error" not in official and "error" not in port else f"{'':>10} {'':>12}")
+            print(f"{row:<8} {name:<15} {f'{height}x{width}, {iters}':<14} {cells[0]} {cells[1].replace('    failed', '  failed')} "
+                  f"{ratios} {port.get('compile_s', float('nan')):14.1f}", flush=True)
+            for side, figures in (("official", official), ("port", port)):
+                if "error" in figures:
+                    print(f"    {side}: {figures['error']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
