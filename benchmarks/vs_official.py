@@ -269,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
                              f"{figures['seconds']:10.2f} {figures['peak_gib']:6.2f}")
             ratios = (f"{port['seconds'] / official['seconds']:10.2f}x {port['peak_gib'] / official['peak_gib']:11.2f}x"
                       if "error" not in official and "error" not in port else f"{'':>10} {'':>12}")
-            print(f"{row:<8} {name:<15} {f'{height}x{width}, {iters}':<14} {cells[0]} {cells[1].replace('    failed', '  failed')} "
+            print(f"{row:<8} {name:<15} {f'{height}x{width}, {iters}':<14} {cells[0]} {cells[1]} "
                   f"{ratios} {port.get('compile_s', float('nan')):14.1f}", flush=True)
             for side, figures in (("official", official), ("port", port)):
                 if "error" in figures:

@@ -76,13 +76,20 @@ def embedded_forward(spec, config, variables, iters: int):
     return jax.jit(lambda left, right: model.apply(variables, left, right, iters=iters, test_mode=True).astype(jnp.float32))
 
 
-def export_stablehlo(spec, config, variables, size: tuple[int, int], iters: int) -> Artifact:
-    """Serialized StableHLO of the test-mode forward, batch symbolic, and height and width
-    symbolic (multiples of the padding multiple) where the model traces that way."""
+def _checked_size(spec, config, size: tuple[int, int]) -> tuple[int, int, int]:
+    """(height, width, padding multiple) of an export request, refused unless the sizes
+    are positive multiples of the model's padding multiple."""
     multiple = padding_multiple(spec, config)
     height, width = size
     if height % multiple or width % multiple or height <= 0 or width <= 0:
         raise ExportError(f"--size {height} {width} must be positive multiples of {multiple} (the caller pads)")
+    return height, width, multiple
+
+
+def export_stablehlo(spec, config, variables, size: tuple[int, int], iters: int) -> Artifact:
+    """Serialized StableHLO of the test-mode forward, batch symbolic, and height and width
+    symbolic (multiples of the padding multiple) where the model traces that way."""
+    height, width, multiple = _checked_size(spec, config, size)
     forward = embedded_forward(spec, config, variables, iters)
     attempts = ((f"b, {multiple}*h, {multiple}*w, 3", True), (f"b, {height}, {width}, 3", False))
     failures = []
@@ -97,18 +104,15 @@ def export_stablehlo(spec, config, variables, size: tuple[int, int], iters: int)
     raise ExportError(f"{spec.name} does not export: " + "; ".join(failures))
 
 
-def onnx_config(spec, config):
+def onnx_config(config):
     """``config`` with the lowerings jax2onnx converts (module docstring)."""
     fields = {f.name for f in dataclasses.fields(config)}
-    return spec.config(**{**dataclasses.asdict(config), **{k: v for k, v in ONNX_LOWERING.items() if k in fields}})
+    return dataclasses.replace(config, **{k: v for k, v in ONNX_LOWERING.items() if k in fields})
 
 
 def export_onnx(spec, config, variables, size: tuple[int, int], iters: int, batch: int = 1) -> bytes:
     """The serialized ONNX model of the test-mode forward for (batch, H, W, 3) images."""
-    multiple = padding_multiple(spec, config)
-    height, width = size
-    if height % multiple or width % multiple or height <= 0 or width <= 0:
-        raise ExportError(f"--size {height} {width} must be positive multiples of {multiple} (the caller pads)")
+    height, width, multiple = _checked_size(spec, config, size)
     if batch < 1:
         raise ExportError(f"--batch must be at least 1, got {batch}: an ONNX file has a fixed batch size "
                           "(a symbolic batch does not convert); export one file per batch size you run")
@@ -116,7 +120,7 @@ def export_onnx(spec, config, variables, size: tuple[int, int], iters: int, batc
         raise ExportError(f"--precision {config.dtype} with --format onnx: onnxruntime's CPU provider has no "
                           f"{config.dtype} Conv, so the file could not run here; export float32 (or use --format stablehlo)")
     to_onnx = _jax2onnx()
-    config = onnx_config(spec, config)
+    config = onnx_config(config)
     model = spec.build(config)
 
     def forward(left, right):

@@ -156,7 +156,7 @@ def test_the_onnx_lowerings_keep_the_parameters_and_the_outputs():
     transposed conv the 3D one's (the end-to-end parity of both is the ONNX tests')."""
     spec = get_model_spec("selective_raft")
     config = spec.config(hidden_dim=32, encoder_dims=(16, 16, 32), feature_dim=32, n_gru_layers=2, corr_levels=2)
-    lowered = export.onnx_config(spec, config)
+    lowered = export.onnx_config(config)
     assert lowered.iteration_lowering == "lax_scan"
     assert jax.tree_util.tree_map(lambda s: (s.shape, s.dtype), spec.variable_shapes(config)) == \
         jax.tree_util.tree_map(lambda s: (s.shape, s.dtype), spec.variable_shapes(lowered))
