@@ -23,8 +23,8 @@ two views' concatenation into a 0-size slice). Two lowerings make the model conv
 export only (same parameters, same sums): the refinement iterations as a ``jax.lax.scan``
 instead of Flax's ``nn.scan`` (``iteration_lowering``; jax2onnx patches ``jnp.shape``,
 which nn.scan needs concrete) that becomes one ONNX ``Loop``, and the IGEV family's 3D
-transposed convolutions as 2D convolutions over the depth taps (``deconv3d_lowering``;
-jax2onnx converts no ``lax`` 3D convolution). DLNR's conditional final refinement is an
+convolutions as 2D convolutions over the depth taps (``conv3d_lowering``, the CPU default
+already; jax2onnx converts no ``lax`` 3D convolution). DLNR's conditional final refinement is an
 ONNX ``If``. float32 only: onnxruntime's CPU provider has no bfloat16 ``Conv``. The file
 carries the model, iterations and precision in its metadata;
 :class:`OnnxPredictor` runs it for ``predict --backend onnxruntime``.
@@ -53,7 +53,7 @@ FORMATS = ("stablehlo", "onnx")
 ONNX_OPSET = 23
 # Config fields that make a model convertible by jax2onnx (module docstring), where the
 # model's config has them.
-ONNX_LOWERING = {"iteration_lowering": "lax_scan", "deconv3d_lowering": "conv2d"}
+ONNX_LOWERING = {"iteration_lowering": "lax_scan", "conv3d_lowering": "conv2d"}
 JAX2ONNX_INSTALL = 'pip install -e ".[onnx]" && pip install --no-deps jax2onnx==0.17.1'
 
 

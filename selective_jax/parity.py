@@ -166,9 +166,12 @@ def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> 
         "disp": jnp.asarray(arrays["disp_gt"][None]),
         "valid": jnp.asarray(arrays["valid_gt"][None]),
     }
-    loss, grads = jax.value_and_grad(adapter.train_loss, argnums=1)(
+    # One compiled program, the batch as constants (dispatched op by op, DLNR's took minutes).
+    # XLA's default convolutions here: IGEV-Stereo's feature-network gradient, fragile in
+    # float32 (official._igev_train_loss), lands 2.8x its tolerance with the Eigen ones.
+    loss, grads = jax.jit(lambda params: jax.value_and_grad(adapter.train_loss, argnums=1)(
         model, params, others, batch, meta["train_iters"], spec.loss_max_disp(config)
-    )
+    ))(params)
     ref_loss = float(arrays["train_loss"])
     rows.append(Row("train_loss", abs(float(loss) - ref_loss), LOSS_RTOL * abs(ref_loss), "train"))
     grad_norm = float(jnp.sqrt(sum(jnp.sum(g.astype(jnp.float32) ** 2) for g in jax.tree_util.tree_leaves(grads))))

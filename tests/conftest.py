@@ -1,6 +1,7 @@
 """Suite-wide settings.
 
-XLA's persistent compilation cache, in a fresh folder per run: many tests compile the same
+XLA's persistent compilation cache, in a fresh folder per run (shared by the xdist workers,
+which inherit the environment): many tests compile the same
 tiny programs (the same model's forward in the evaluation and the prediction command, a
 killed run and its resumption in two processes), and on a 2-core CPU compiling dominates.
 The environment variables reach the tests' subprocesses too. Numerics are unchanged: a
@@ -13,3 +14,15 @@ import tempfile
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="selective-jax-xla-cache-"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# Two test processes share one machine (pytest-xdist, pyproject.toml): on a GPU neither may
+# take three quarters of its memory up front.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+# The longest files first: xdist hands whole files to its two workers in this order, so that
+# the short ones fill in at the end instead of one long file running alone.
+LONGEST_FILES = ("test_training.py", "test_dlnr.py", "test_models.py", "test_multihost.py", "test_export.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: index for index, name in enumerate(LONGEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept

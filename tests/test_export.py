@@ -14,7 +14,6 @@ import pytest
 from selective_jax import export, parity, predict
 from selective_jax.data import frame_io
 from selective_jax.models.registry import get_model_spec
-from selective_jax.parts.conv_blocks import ConvTranspose
 from tests.test_eval import write_rgb
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -152,8 +151,8 @@ def test_predict_runs_an_onnx_file_with_outputs_and_metrics(raft_onnx, tmp_path,
 
 def test_the_onnx_lowerings_keep_the_parameters_and_the_outputs():
     """The export's lowerings read the same parameter tree as the default ones; the
-    lax.scan iterations give the nn.scan's every-iteration outputs, and the 2D-sliced 3D
-    transposed conv the 3D one's (the end-to-end parity of both is the ONNX tests')."""
+    lax.scan iterations give the nn.scan's every-iteration outputs (both 3D conv lowerings
+    are test_igev's; the end-to-end parity of the export is the ONNX tests')."""
     spec = get_model_spec("selective_raft")
     config = spec.config(hidden_dim=32, encoder_dims=(16, 16, 32), feature_dim=32, n_gru_layers=2, corr_levels=2)
     lowered = export.onnx_config(config)
@@ -167,12 +166,6 @@ def test_the_onnx_lowerings_keep_the_parameters_and_the_outputs():
     scanned, looped = (_training_outputs(spec.build(c), variables, left, right) for c in (config, lowered))
     assert scanned.shape == (3, 1, 64, 128)
     np.testing.assert_array_equal(np.asarray(looped), np.asarray(scanned))
-
-    volume = jax.numpy.asarray(rng.normal(size=(1, 6, 5, 7, 8)), jax.numpy.float32)
-    native, sliced = (ConvTranspose(4, 4, 2, 1, ndim=3, depth_sliced=flag) for flag in (False, True))
-    weights = native.init(jax.random.PRNGKey(0), volume)
-    expected = native.apply(weights, volume)
-    np.testing.assert_allclose(sliced.apply(weights, volume), expected, rtol=0, atol=1e-5 * float(np.abs(expected).max()))
 
 
 def _training_outputs(model, variables, left, right):

@@ -22,6 +22,7 @@ from selective_jax.parts.aggregation import group_correlation_volume
 from selective_jax.parts.conv_blocks import BatchNorm3d, ConvTranspose
 from selective_jax.parts.correlation import lookup_row
 from selective_jax.parts.geometry import lookup_disparity_axis
+from selective_jax.parts.layers import CONV3D_LOWERINGS, conv
 from selective_jax.parts.mobilenet import FEATURE_GROUPS
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_igev.json"
@@ -187,9 +188,35 @@ def test_image_size_must_be_a_multiple_of_32():
         jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), image, image, iters=1))
 
 
-def test_transposed_conv_matches_pytorch_semantics():
+@pytest.mark.parametrize("lowering", CONV3D_LOWERINGS[1:])
+def test_conv3d_matches_pytorch_semantics(lowering):
+    """Against a direct numpy correlation of Conv3d(kernel 3, stride 2, padding 1) and
+    of a 1x1x1 conv, in both lowerings, with a PyTorch-layout (out, in, k, k, k) weight."""
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal((2, 4, 7, 6, 5))  # (N, C_in, D, H, W)
+    for kernel, stride, pad in ((3, 2, 1), (1, 1, 0)):
+        weight = rng.standard_normal((3, 4, kernel, kernel, kernel))
+        bias = rng.standard_normal(3)
+        padded = np.pad(x, ((0, 0), (0, 0), *[(pad, pad)] * 3))
+        out_size = [(n + 2 * pad - kernel) // stride + 1 for n in x.shape[2:]]
+        expected = np.zeros((2, 3, *out_size))
+        for d, h, w in np.ndindex(*out_size):
+            patch = padded[:, :, stride * d:stride * d + kernel, stride * h:stride * h + kernel,
+                           stride * w:stride * w + kernel]
+            expected[:, :, d, h, w] = np.einsum("nidhw,oidhw->no", patch, weight) + bias
+        layer = conv(3, kernel_size=kernel, stride=stride, padding=pad, ndim=3, conv3d_lowering=lowering)
+        params = {"kernel": to_flax_layout(weight.astype(np.float32)), "bias": bias.astype(np.float32)}
+        y = layer.apply({"params": params}, jnp.asarray(np.moveaxis(x, 1, -1), jnp.float32))
+        np.testing.assert_allclose(np.moveaxis(np.asarray(y), -1, 1), expected, atol=1e-5)
+    with pytest.raises(ValueError, match="conv3d_lowering must be one of"):
+        conv(3, ndim=3, conv3d_lowering="conv1d").init(jax.random.PRNGKey(0), jnp.zeros((1, 3, 3, 3, 4)))
+
+
+@pytest.mark.parametrize("lowering", CONV3D_LOWERINGS[1:])
+def test_transposed_conv_matches_pytorch_semantics(lowering):
     """Against a direct scatter-add of ConvTranspose3d(kernel 4, stride 2, padding 1)
-    with a PyTorch-layout (in, out, k, k, k) weight, loaded through the converter."""
+    with a PyTorch-layout (in, out, k, k, k) weight, loaded through the converter, in
+    both lowerings."""
     rng = np.random.default_rng(0)
     weight = rng.standard_normal((5, 3, 4, 4, 4))
     x = rng.standard_normal((1, 5, 3, 2, 4))  # (N, C_in, D, H, W)
@@ -199,7 +226,7 @@ def test_transposed_conv_matches_pytorch_semantics():
             "ni,iodhw->nodhw", x[:, :, d, h, w], weight
         )
     expected = out[:, :, 1:-1, 1:-1, 1:-1]  # padding 1 crops one voxel per side
-    layer = ConvTranspose(3, 4, 2, 1, use_bias=False, ndim=3)
+    layer = ConvTranspose(3, 4, 2, 1, use_bias=False, ndim=3, conv3d_lowering=lowering)
     kernel = to_flax_layout(weight.astype(np.float32), transposed_conv=True)
     y = layer.apply({"params": {"kernel": kernel}}, jnp.asarray(np.moveaxis(x, 1, -1), jnp.float32))
     np.testing.assert_allclose(np.moveaxis(np.asarray(y), -1, 1), expected, atol=1e-5)

@@ -102,15 +102,20 @@ def tiny_variables():
 
 
 def test_test_mode_equals_last_training_prediction(tiny_variables):
+    """Also where test mode computes the upsampling mask only at the last iteration."""
     model, variables = tiny_variables
     rng = np.random.default_rng(0)
     image1 = jnp.asarray(rng.uniform(0, 255, (1, 32, 64, 3)), jnp.float32)
     image2 = jnp.asarray(np.roll(np.asarray(image1), -3, axis=2))
-    final = model.apply(variables, image1, image2, iters=3, test_mode=True)
-    sequence = model.apply(variables, image1, image2, iters=3)["disp_preds"]
-    assert sequence.shape == (3, 1, 32, 64)
+    final, state = model.apply(variables, image1, image2, iters=3, test_mode=True, mutable=["intermediates"])
+    sequence, trained = model.apply(variables, image1, image2, iters=3, mutable=["intermediates"])
+    assert sequence["disp_preds"].shape == (3, 1, 32, 64)
     assert final.shape == (1, 32, 64)
-    np.testing.assert_allclose(final, sequence[-1], atol=1e-5)
+    np.testing.assert_allclose(final, sequence["disp_preds"][-1], atol=1e-5)
+    test_masks = state["intermediates"]["refinement"]["mask"][0]
+    train_masks = trained["intermediates"]["refinement"]["mask"][0]
+    assert not np.any(test_masks[:-1]) and np.all(np.any(train_masks != 0, axis=(1, 2, 3, 4)))
+    np.testing.assert_allclose(test_masks[-1], train_masks[-1], atol=1e-6)
 
 
 def test_disp_init_is_where_the_first_lookup_happens(tiny_variables):

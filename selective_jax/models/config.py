@@ -42,6 +42,7 @@ import dataclasses
 import jax.numpy as jnp
 
 from selective_jax.errors import ConfigError
+from selective_jax.parts.layers import CONV3D_LOWERINGS
 
 # float64 (with jax_enable_x64) exists to check the port against the official float64 run.
 _DTYPES = {
@@ -59,7 +60,6 @@ ENCODERS = ("residual", "transformer")
 FINAL_REFINEMENTS = ("none", "normalization")
 CORR_IMPLEMENTATIONS = ("reg", "alt")
 ITERATION_LOWERINGS = ("scan", "lax_scan")
-DECONV3D_LOWERINGS = ("conv3d", "conv2d")
 
 
 def compute_dtype(name: str):
@@ -317,9 +317,10 @@ class IGEVConfig(IterativeConfig):
         validity bound.
       mask_feature_scale: factor on the update block's 32-channel mask features
         (Selective-IGEV 0.25, to balance gradients as RAFT's mask; IGEV-Stereo 1).
-      deconv3d_lowering: how the cost aggregation's 3D transposed convs trace their
-        stride-1 phase convolutions: "conv3d" (the default) or "conv2d", each as a sum of
-        2D convolutions over its depth taps (the same products summed in another order).
+      conv3d_lowering: how the cost volume's 3D convolutions are computed: "conv3d"
+        (XLA's), "conv2d" (each as a sum of 2D convolutions over its depth taps, the same
+        products summed in another order) or "auto" (the default: "conv2d" on CPU,
+        "conv3d" elsewhere; :func:`~selective_jax.parts.layers.resolve_conv3d_lowering`).
         The ONNX export sets "conv2d": jax2onnx converts no ``lax`` 3D convolution.
     """
 
@@ -329,7 +330,7 @@ class IGEVConfig(IterativeConfig):
     n_downsample: int = 2
     max_disp: int = 192
     mask_feature_scale: float = 0.25
-    deconv3d_lowering: str = "conv3d"
+    conv3d_lowering: str = "auto"
 
     def __post_init__(self):
         # JSON and argparse give lists; the frozen config keeps a hashable tuple.
@@ -351,4 +352,4 @@ class IGEVConfig(IterativeConfig):
             )
         if self.max_disp < 32 or self.max_disp % 32:
             raise ConfigError(f"max_disp must be a positive multiple of 32, got {self.max_disp}")
-        _choice(self, "deconv3d_lowering", DECONV3D_LOWERINGS)
+        _choice(self, "conv3d_lowering", CONV3D_LOWERINGS)

@@ -114,14 +114,16 @@ class IGEVStereo(nn.Module):
         match_left, match_right = match[:batch], match[batch:]
 
         volume = group_correlation_volume(match_left, match_right, cfg.max_disp // FEATURE_FACTOR, GWC_GROUPS)
-        volume = BasicConv(GWC_GROUPS, kernel_size=3, padding=1, norm="batch", ndim=3, dtype=dtype, name="corr_stem")(
+        volume = BasicConv(GWC_GROUPS, kernel_size=3, padding=1, norm="batch", ndim=3, dtype=dtype,
+                           conv3d_lowering=cfg.conv3d_lowering, name="corr_stem")(
             volume.astype(dtype), train
         )
         volume = FeatureAttention(GWC_GROUPS, dtype, name="corr_feature_att")(volume, features_left[0])
-        geo_volume = Hourglass(GWC_GROUPS, dtype, cfg.deconv3d_lowering == "conv2d", name="cost_agg")(
+        geo_volume = Hourglass(GWC_GROUPS, dtype, cfg.conv3d_lowering, name="cost_agg")(
             volume, features_left, train
         )
-        logits = conv(1, kernel_size=3, use_bias=False, ndim=3, dtype=dtype, name="classifier")(geo_volume)
+        logits = conv(1, kernel_size=3, use_bias=False, ndim=3, dtype=dtype, conv3d_lowering=cfg.conv3d_lowering,
+                      name="classifier")(geo_volume)
         init_disp = disparity_regression(logits[..., 0].astype(real))
         for name, value in (
             ("feature_left", tuple(features_left)), ("stem_2x", stem_2x), ("match_left", match_left),

@@ -278,9 +278,7 @@ def _raft_arrays(out, inter) -> dict[str, np.ndarray]:
 
 
 def _raft_train_loss(model, params, others, batch, iters, max_disp):
-    out = model.apply(
-        {"params": params, **others}, batch["image1"], batch["image2"], iters=iters, train=True
-    )
+    out = model.apply({"params": params, **others}, batch["image1"], batch["image2"], iters=iters, train=True)
     # The official RAFTs train on -disp_gt; the absolute errors and the mask are the same.
     return sequence_loss(
         out["disp_preds"], batch["disp"], batch["valid"], final_disp=out.get("final_disp"),

@@ -69,12 +69,12 @@ class Hourglass(nn.Module):
     ``BasicConv`` concatenated with the skip, three ``BasicConv`` (1x1x1, 3x3x3,
     3x3x3) and a feature attention, twice; then a plain transposed conv to 8 channels
     (no norm, no activation). Every 3D batch norm is trained with batch statistics.
-    ``depth_sliced``: the transposed convs' (:class:`~selective_jax.parts.conv_blocks.ConvTranspose`).
+    ``conv3d_lowering``: how its 3D convolutions are computed (:func:`~selective_jax.parts.layers.conv3d`).
     """
 
     in_channels: int = 8
     dtype: Dtype = jnp.float32
-    depth_sliced: bool = False
+    conv3d_lowering: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, features: Sequence[jax.Array], train: bool = False) -> jax.Array:
@@ -83,7 +83,7 @@ class Hourglass(nn.Module):
         def conv3d(y, out, name, kernel=3, stride=1, deconv=False):
             return BasicConv(
                 out, kernel_size=kernel, stride=stride, padding=kernel // 2 if not deconv else 1, norm="batch",
-                deconv=deconv, ndim=3, dtype=self.dtype, depth_sliced=self.depth_sliced, name=name,
+                deconv=deconv, ndim=3, dtype=self.dtype, conv3d_lowering=self.conv3d_lowering, name=name,
             )(y, train)
 
         def attend(y, feature, name):
@@ -111,5 +111,5 @@ class Hourglass(nn.Module):
         # The official conv1_up builds a BatchNorm3d but applies neither it nor an activation.
         return BasicConv(
             8, kernel_size=4, stride=2, padding=1, norm="none", deconv=True, ndim=3, activation=False,
-            dtype=self.dtype, depth_sliced=self.depth_sliced, name="conv1_up",
+            dtype=self.dtype, conv3d_lowering=self.conv3d_lowering, name="conv1_up",
         )(conv1)

@@ -22,7 +22,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.parts.layers import NORM_EPS, Dtype, conv, frozen_batch_norm, instance_norm, resize_nearest
+from selective_jax.parts.layers import NORM_EPS, Dtype, conv, conv3d, frozen_batch_norm, instance_norm, resize_nearest
 
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU()'s default negative slope
 BN_MOMENTUM = 0.1  # PyTorch's: running = (1 - momentum) * running + momentum * batch
@@ -43,10 +43,8 @@ class ConvTranspose(nn.Module):
     the inserted zeros, and without input-dilated convolutions, which XLA:CPU runs
     on a slow path.
 
-    ``depth_sliced`` (3D only): each phase's 3D convolution as the sum, over the
-    kernel's depth taps, of 2D convolutions with the depth folded into the batch: the
-    same products summed in another order, for the ONNX export (jax2onnx converts no
-    ``lax`` 3D convolution).
+    ``conv3d_lowering`` (3D only): how each phase's 3D convolution is computed
+    (:func:`~selective_jax.parts.layers.conv3d`).
     """
 
     features: int
@@ -56,7 +54,7 @@ class ConvTranspose(nn.Module):
     use_bias: bool = True
     ndim: int = 2
     dtype: Dtype = jnp.float32
-    depth_sliced: bool = False
+    conv3d_lowering: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -94,8 +92,8 @@ class ConvTranspose(nn.Module):
                 for r, m in zip(phase, per_phase)
             )
             sub_kernel = kernel[tuple(slice(first_tap[r], None, s) for r in phase)]
-            if self.depth_sliced and nd == 3:
-                outputs.append(_depth_sliced_conv3d(x[(slice(None), *window)], sub_kernel))
+            if nd == 3:
+                outputs.append(conv3d(x[(slice(None), *window)], sub_kernel, (1,) * 3, (0,) * 3, self.conv3d_lowering))
             else:
                 outputs.append(
                     jax.lax.conv_general_dilated(x[(slice(None), *window)], sub_kernel, (1,) * nd, "VALID",
@@ -111,19 +109,6 @@ class ConvTranspose(nn.Module):
         return y
 
 
-def _depth_sliced_conv3d(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """A stride-1 VALID 3D convolution (NDHWC, DHWIO) as the sum over the kernel's depth
-    taps of 2D convolutions of the depth-shifted input, its depth folded into the batch."""
-    batch, depth, height, width, channels = x.shape
-    out_depth = depth - kernel.shape[0] + 1
-    total = None
-    for tap in range(kernel.shape[0]):
-        planes = x[:, tap:tap + out_depth].reshape(batch * out_depth, height, width, channels)
-        y = jax.lax.conv_general_dilated(planes, kernel[tap], (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        total = y if total is None else total + y
-    return total.reshape(batch, out_depth, *total.shape[1:])
-
-
 def conv_transpose(
     features: int,
     *,
@@ -133,11 +118,11 @@ def conv_transpose(
     use_bias: bool = True,
     ndim: int = 2,
     dtype: Dtype = jnp.float32,
-    depth_sliced: bool = False,
+    conv3d_lowering: str = "auto",
     name: str | None = None,
 ) -> ConvTranspose:
     """A :class:`ConvTranspose`, with the argument order of :func:`layers.conv`."""
-    return ConvTranspose(features, kernel_size, stride, padding, use_bias, ndim, dtype, depth_sliced, name=name)
+    return ConvTranspose(features, kernel_size, stride, padding, use_bias, ndim, dtype, conv3d_lowering, name=name)
 
 
 def _channel_mean(x: jax.Array) -> jax.Array:
@@ -222,8 +207,8 @@ class BasicConv(nn.Module):
 
     ``norm``: "batch" (BatchNorm2d frozen, BatchNorm3d trained as the official
     training does), "instance" or "none"; ``ndim`` 2 or 3; ``negative_slope`` 0 is a
-    ReLU (DLNR's ``BasicConv``); ``depth_sliced``: a 3D transposed conv's
-    (:class:`ConvTranspose`).
+    ReLU (DLNR's ``BasicConv``); ``conv3d_lowering``: a 3D conv's
+    (:func:`~selective_jax.parts.layers.conv3d`).
     """
 
     features: int
@@ -237,17 +222,18 @@ class BasicConv(nn.Module):
     dilation: int = 1
     negative_slope: float = LEAKY_SLOPE
     dtype: Dtype = jnp.float32
-    depth_sliced: bool = False
+    conv3d_lowering: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         if self.norm not in NORMS:
             raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
-        options = dict(kernel_size=self.kernel_size, stride=self.stride, padding=self.padding, use_bias=False, ndim=self.ndim)
+        options = dict(kernel_size=self.kernel_size, stride=self.stride, padding=self.padding, use_bias=False,
+                       ndim=self.ndim, dtype=self.dtype, conv3d_lowering=self.conv3d_lowering, name="conv")
         if self.deconv:
-            x = conv_transpose(self.features, **options, dtype=self.dtype, depth_sliced=self.depth_sliced, name="conv")(x)
+            x = conv_transpose(self.features, **options)(x)
         else:
-            x = conv(self.features, **options, dilation=self.dilation, dtype=self.dtype, name="conv")(x)
+            x = conv(self.features, **options, dilation=self.dilation)(x)
         if self.norm == "instance":
             x = instance_norm(x)
         elif self.norm == "batch" and self.ndim == 3:

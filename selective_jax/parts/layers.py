@@ -20,6 +20,9 @@ Dtype = Any
 NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
 
 
+CONV3D_LOWERINGS = ("auto", "conv3d", "conv2d")
+
+
 def conv(
     features: int,
     *,
@@ -31,17 +34,23 @@ def conv(
     dilation: int = 1,
     ndim: int = 2,
     dtype: Dtype = jnp.float32,
+    conv3d_lowering: str = "auto",
     name: str | None = None,
-) -> nn.Conv:
+) -> nn.Module:
     """``nn.Conv2d`` / ``nn.Conv3d`` with PyTorch's symmetric zero padding.
 
     ``kernel_size``, ``stride`` and ``padding`` take one int for every spatial axis
     or one value per axis; ``padding=None`` means ``kernel_size // 2``; ``groups`` and
     ``dilation`` as PyTorch's (``groups=C`` is a depthwise conv). Parameters are float32; ``dtype`` is
-    the compute dtype. Built inside a parent's ``@nn.compact``.
+    the compute dtype. 3D convolutions are a :class:`Conv3d` (``conv3d_lowering``). Built
+    inside a parent's ``@nn.compact``.
     """
     kernel = _per_axis(kernel_size, ndim)
     pad = tuple(k // 2 for k in kernel) if padding is None else _per_axis(padding, ndim)
+    if ndim == 3:
+        if groups != 1 or dilation != 1:
+            raise ValueError(f"3D convolutions take groups=1 and dilation=1, got {groups} and {dilation}")
+        return Conv3d(features, kernel, _per_axis(stride, ndim), pad, use_bias, dtype, conv3d_lowering, name=name)
     return nn.Conv(
         features,
         kernel,
@@ -54,6 +63,71 @@ def conv(
         param_dtype=jnp.float32,
         name=name,
     )
+
+
+def resolve_conv3d_lowering(lowering: str) -> str:
+    """``"auto"``: ``"conv2d"`` on CPU, where XLA's 3D convolution is slower than 2D ones
+    over the depth taps (2.4x on an IGEV hourglass volume) and at full Middlebury size asks
+    for a run-time workspace past the memory plan (``std::bad_alloc``); ``"conv3d"``
+    elsewhere (cuDNN and TPUs run 3D convolutions natively)."""
+    if lowering not in CONV3D_LOWERINGS:
+        raise ValueError(f"conv3d_lowering must be one of {CONV3D_LOWERINGS}, got {lowering!r}")
+    if lowering == "auto":
+        return "conv2d" if jax.default_backend() == "cpu" else "conv3d"
+    return lowering
+
+
+def conv3d(x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Sequence[int], lowering: str) -> jax.Array:
+    """A 3D convolution, NDHWC with a DHWIO kernel, symmetric zero ``padding`` per axis.
+
+    ``lowering`` "conv2d" (:func:`resolve_conv3d_lowering`): the sum over the kernel's
+    depth taps of 2D convolutions of the depth-strided input planes, depth folded into
+    the batch: the same products summed in another order.
+    """
+    if resolve_conv3d_lowering(lowering) == "conv3d":
+        return jax.lax.conv_general_dilated(
+            x, kernel, tuple(strides), [(p, p) for p in padding], dimension_numbers=("NDHWC", "DHWIO", "NDHWC")
+        )
+    depth_stride, depth_pad = strides[0], padding[0]
+    x = jnp.pad(x, ((0, 0), (depth_pad, depth_pad), (0, 0), (0, 0), (0, 0)))
+    batch, depth, height, width, channels = x.shape
+    out_depth = (depth - kernel.shape[0]) // depth_stride + 1
+    if out_depth < 1:
+        raise ValueError(f"3D convolution of depth {depth} (padded) with a depth-{kernel.shape[0]} kernel")
+    total = None
+    for tap in range(kernel.shape[0]):
+        planes = x[:, tap:tap + depth_stride * (out_depth - 1) + 1:depth_stride]
+        y = jax.lax.conv_general_dilated(
+            planes.reshape(batch * out_depth, height, width, channels), kernel[tap], tuple(strides[1:]),
+            [(p, p) for p in padding[1:]], dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        )
+        total = y if total is None else total + y
+    return total.reshape(batch, out_depth, *total.shape[1:])
+
+
+class Conv3d(nn.Module):
+    """``nn.Conv3d`` (groups 1, dilation 1) with the parameters of Flax's ``nn.Conv``
+    (``kernel`` (kd, kh, kw, in, out), ``bias``), lowered as :func:`conv3d`."""
+
+    features: int
+    kernel_size: tuple[int, int, int]
+    strides: tuple[int, int, int]
+    padding: tuple[int, int, int]
+    use_bias: bool = True
+    dtype: Dtype = jnp.float32
+    lowering: str = "auto"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if x.ndim != 5:
+            raise ValueError(f"Conv3d takes (batch, depth, height, width, channels), got shape {x.shape}")
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, x.shape[-1], self.features), jnp.float32
+        )
+        y = conv3d(x.astype(self.dtype), kernel.astype(self.dtype), self.strides, self.padding, self.lowering)
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32).astype(self.dtype)
+        return y
 
 
 def _per_axis(value: int | Sequence[int], ndim: int) -> tuple[int, ...]:

@@ -29,7 +29,8 @@ from selective_jax.parts.update import MultiLevelUpdateBlock, UpdateBlockSpec
 class RefinementStep(nn.Module):
     """One iteration. The carry is (hidden states, state, mask); per iteration it emits
     (state, mask) for the upsampling, which runs after the scan on all iterations at
-    once (it does not feed back into the loop), or nothing in test mode.
+    once (it does not feed back into the loop), or nothing in test mode, where only the
+    last iteration (``last``, scanned) computes its mask, the one upsampled with.
 
     Intermediates per iteration: ``lookup`` (the looked-up cost), ``delta_disp`` (the
     residual as a positive disparity) and ``mask``.
@@ -41,13 +42,13 @@ class RefinementStep(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, carry, context: RecurrentContext, volume):
+    def __call__(self, carry, context: RecurrentContext, volume, last: jax.Array):
         net, state, _ = carry
         state = jax.lax.stop_gradient(state)
         cost = volume.lookup(state, self.radius)
         displacement = volume.displacement(state)[..., None]
         net, mask, delta = MultiLevelUpdateBlock(self.block, self.dtype, name="update_block")(
-            net, context, cost.astype(self.dtype), displacement.astype(self.dtype)
+            net, context, cost.astype(self.dtype), displacement.astype(self.dtype), last if self.test_mode else None
         )
         delta = delta[..., 0].astype(state.dtype)
         state = state + delta
@@ -68,21 +69,22 @@ class _FunctionalScan:
 
     def __call__(self, carry, *broadcast):
         first = None
-        length = self.length
+        last = last_iteration_flags(self.length)
         if self.step.is_initializing():
-            carry, first = self.step(carry, *broadcast)
-            length -= 1
-            if not length:
+            carry, first = self.step(carry, *broadcast, last[0])
+            last = last[1:]
+            if not last.shape[0]:
                 return carry, None if first is None else jax.tree_util.tree_map(lambda x: x[None], first)
         variables = {name: tree for name, tree in self.step.variables.items() if name != "intermediates"}
         unbound = self.step.clone(parent=None, name=None)
 
-        def body(carry, _):
-            return unbound.apply(variables, carry, *broadcast)
+        def body(carry, is_last):
+            return unbound.apply(variables, carry, *broadcast, is_last)
 
         if self.remat:
             body = jax.checkpoint(body, prevent_cse=self.unroll)
-        carry, outputs = jax.lax.scan(body, carry, None, length=length, unroll=length if self.unroll else 1)
+        length = last.shape[0]
+        carry, outputs = jax.lax.scan(body, carry, last, unroll=length if self.unroll else 1)
         if first is not None:
             outputs = jax.tree_util.tree_map(lambda x, xs: jnp.concatenate([x[None], xs]), first, outputs)
         return carry, outputs
@@ -107,15 +109,26 @@ def refinement_scan(config, iters: int) -> Callable[..., Callable]:
         # Inside a rolled scan XLA cannot merge the recomputation with the forward
         # pass; unrolled it can, which would silently undo the remat.
         step = nn.remat(step, prevent_cse=bool(config.unroll_iterations))
-    return nn.scan(
+    scan = nn.scan(
         step,
         variable_broadcast="params",
         variable_axes={"intermediates": 0},
         split_rngs={"params": False},
-        in_axes=(nn.broadcast, nn.broadcast),
+        in_axes=(nn.broadcast, nn.broadcast, 0),
         length=iters,
         unroll=iters if config.unroll_iterations else 1,
     )
+
+    def build(*args, **kwargs):
+        scanned = scan(*args, **kwargs)
+        return lambda carry, context, volume: scanned(carry, context, volume, last_iteration_flags(iters))
+
+    return build
+
+
+def last_iteration_flags(iters: int) -> jax.Array:
+    """The scanned ``last`` input of :class:`RefinementStep`: true at the final iteration."""
+    return jnp.arange(iters) == iters - 1
 
 
 def check_stereo_pair(image1: jax.Array, image2: jax.Array, multiple: int) -> None:

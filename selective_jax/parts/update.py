@@ -129,6 +129,10 @@ class MultiLevelUpdateBlock(nn.Module):
     Returns the new states (finest first), the upsampling mask (scaled) and the
     residual at the finest level (``displacement_channels`` channels). LSTM units sow
     each level's returned ``cell<level>`` and ``hidden<level>``.
+
+    ``mask_wanted`` (a traced bool, or None for always): the mask head runs only where
+    it is true, zeros otherwise. In test mode only the last iteration's mask is upsampled
+    with, and RAFT's convex-mask head is ~12 % of an iteration's arithmetic.
     """
 
     spec: UpdateBlockSpec
@@ -141,6 +145,7 @@ class MultiLevelUpdateBlock(nn.Module):
         context: RecurrentContext,
         cost: jax.Array,
         disp: jax.Array,
+        mask_wanted: jax.Array | None = None,
     ) -> tuple[tuple[jax.Array, ...], jax.Array, jax.Array]:
         cfg = self.spec.config
         n_levels = cfg.n_gru_layers
@@ -183,9 +188,21 @@ class MultiLevelUpdateBlock(nn.Module):
 
         finest = hidden_of(net[0])
         delta = DispHead(self.spec.displacement_channels, dtype=self.dtype, name="disp_head")(finest)
+        if mask_wanted is None or self.is_initializing():
+            mask = self.mask_head(finest)
+        else:
+            channels = 9 * self.spec.upsample_factor**2 if self.spec.mask == "convex" else MASK_FEATURES
+            mask = nn.cond(
+                mask_wanted, MultiLevelUpdateBlock.mask_head,
+                lambda _, h: jnp.zeros((*h.shape[:-1], channels), self.dtype), self, finest,
+            )
+        return tuple(net), mask, delta
+
+    def mask_head(self, finest: jax.Array) -> jax.Array:
+        """The scaled upsampling mask from the finest hidden state."""
         if self.spec.mask == "convex":
             mask = nn.relu(conv(CONVEX_MASK_HIDDEN, kernel_size=3, dtype=self.dtype, name="mask_0")(finest))
             mask = conv(9 * self.spec.upsample_factor**2, kernel_size=1, padding=0, dtype=self.dtype, name="mask_2")(mask)
         else:
             mask = nn.relu(conv(MASK_FEATURES, kernel_size=3, dtype=self.dtype, name="mask_feat_4_0")(finest))
-        return tuple(net), self.spec.mask_scale * mask, delta
+        return self.spec.mask_scale * mask
