@@ -15,6 +15,7 @@ from selective_jax import export, parity, predict
 from selective_jax.data import frame_io
 from selective_jax.models.registry import get_model_spec
 from tests.test_eval import write_rgb
+from tests.test_predict import BF16_MEAN_ERROR_OF_MAX, BF16_OFF_BY_3PX_FRACTION
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -58,6 +59,25 @@ def test_the_artifact_takes_any_batch_and_a_larger_size(igev_artifact):
     wider = exported.call(np.pad(left, ((0, 0), (0, 32), (0, 0)), mode="edge")[None],
                           np.pad(right, ((0, 0), (0, 32), (0, 0)), mode="edge")[None])
     assert wider.shape == (1, left.shape[0], left.shape[1] + 32)
+
+
+def test_bfloat16_artifact_stays_within_the_prediction_bound(tmp_path):
+    """Selective-RAFT's fixture checkpoint exported in bfloat16 against the official float32
+    disparity, within the prediction command's bfloat16 bounds (tests/test_predict.py)."""
+    checkpoint = predict.make_demo_checkpoint(tmp_path / "selective_raft.msgpack", "selective_raft")
+    fixture = parity.Fixture.load(FIXTURES / "selective_raft.json")
+    height, width = fixture.meta["size"]
+    artifact = tmp_path / "selective_raft_bf16.stablehlo"
+    assert export.main(["--checkpoint", str(checkpoint), "--size", str(height), str(width), "--iters",
+                        str(fixture.meta["iters"]), "--precision", "bfloat16", "--output", str(artifact)]) == 0
+    left, right = (fixture.arrays[k].astype(np.float32)[None] for k in ("image1", "image2"))
+    disparity = np.asarray(export.load_artifact(artifact).call(left, right))[0]
+    official = -fixture.arrays["disp_up"][-1]
+    error = np.abs(disparity - official)
+    assert np.all(np.isfinite(disparity))
+    assert error.mean() <= BF16_MEAN_ERROR_OF_MAX * np.max(np.abs(official))
+    assert np.mean(error > 3.0) <= BF16_OFF_BY_3PX_FRACTION
+    assert error.mean() > parity.FORWARD_TOL * max(1.0, np.max(np.abs(official)))  # bfloat16 ran
 
 
 def test_bad_export_requests_get_one_line(igev_artifact, tmp_path, capsys):

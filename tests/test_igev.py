@@ -23,7 +23,7 @@ from selective_jax.parts.conv_blocks import BatchNorm3d, ConvTranspose
 from selective_jax.parts.correlation import lookup_row
 from selective_jax.parts.geometry import lookup_disparity_axis
 from selective_jax.parts.layers import CONV3D_LOWERINGS, conv
-from selective_jax.parts.mobilenet import FEATURE_GROUPS
+from selective_jax.parts.mobilenet import FEATURE_GROUPS, DepthwiseConv3x3
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_igev.json"
 SELECTIVE_IGEV = get_model_spec("selective_igev")
@@ -210,6 +210,21 @@ def test_conv3d_matches_pytorch_semantics(lowering):
         np.testing.assert_allclose(np.moveaxis(np.asarray(y), -1, 1), expected, atol=1e-5)
     with pytest.raises(ValueError, match="conv3d_lowering must be one of"):
         conv(3, ndim=3, conv3d_lowering="conv1d").init(jax.random.PRNGKey(0), jnp.zeros((1, 3, 3, 3, 4)))
+
+
+def test_depthwise_conv_is_the_grouped_convolution():
+    """The shifted-product depthwise conv against XLA's grouped convolution, the same
+    parameter, strides 1 and 2, even and odd sizes."""
+    rng = np.random.default_rng(2)
+    for shape, stride in (((2, 6, 8, 5), 1), ((1, 7, 9, 5), 2), ((1, 8, 6, 5), 2)):
+        x = jnp.asarray(rng.standard_normal(shape), jnp.float32)
+        layer = DepthwiseConv3x3(shape[-1], stride)
+        variables = layer.init(jax.random.PRNGKey(0), x)
+        grouped = jax.lax.conv_general_dilated(
+            x, variables["params"]["kernel"], (stride, stride), [(1, 1), (1, 1)],
+            dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=shape[-1],
+        )
+        np.testing.assert_allclose(np.asarray(layer.apply(variables, x)), np.asarray(grouped), atol=1e-5)
 
 
 @pytest.mark.parametrize("lowering", CONV3D_LOWERINGS[1:])

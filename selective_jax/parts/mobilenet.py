@@ -58,21 +58,36 @@ def relu6(x: jax.Array) -> jax.Array:
     return jnp.clip(x, 0, 6)
 
 
-def depthwise_conv(
-    channels: int, stride: int, *, dtype: Dtype, name: str
-) -> nn.Conv:
+def depthwise_conv(channels: int, stride: int, *, dtype: Dtype, name: str) -> "DepthwiseConv3x3":
     """3x3 depthwise conv, padding 1, no bias (timm ``create_conv2d`` with groups=channels)."""
-    return nn.Conv(
-        channels,
-        (3, 3),
-        strides=(stride, stride),
-        padding=[(1, 1), (1, 1)],
-        feature_group_count=channels,
-        use_bias=False,
-        dtype=dtype,
-        param_dtype=jnp.float32,
-        name=name,
-    )
+    return DepthwiseConv3x3(channels, stride, dtype, name=name)
+
+
+class DepthwiseConv3x3(nn.Module):
+    """A 3x3 depthwise conv, padding 1, no bias, with the parameter of Flax's grouped
+    ``nn.Conv`` (``kernel`` (3, 3, 1, C)), computed as nine shifted products summed: one
+    fused loop, where XLA:CPU's grouped convolution ran these at ~0.3 GFLOP/s (1.2 s of
+    Selective-IGEV's 384x512 forward)."""
+
+    channels: int
+    stride: int = 1
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if x.shape[-1] != self.channels:
+            raise ValueError(f"depthwise conv of {self.channels} channels got input of shape {x.shape}")
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, 1, self.channels), jnp.float32)
+        x, kernel = x.astype(self.dtype), kernel.astype(self.dtype)
+        s = self.stride
+        height, width = ((n + 2 - 3) // s + 1 for n in x.shape[1:3])
+        padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+        total = None
+        for a in range(3):
+            for b in range(3):
+                tap = padded[:, a:a + s * (height - 1) + 1:s, b:b + s * (width - 1) + 1:s] * kernel[a, b, 0]
+                total = tap if total is None else total + tap
+        return total
 
 
 class DepthwiseSeparable(nn.Module):
