@@ -71,13 +71,24 @@ def convert(checkpoint: Path, output: Path, size: tuple[int, int], iters: int) -
     return seconds
 
 
+def demo_onnx(name: str, folder: Path, size: tuple[int, int], iters: int, row: dict) -> tuple[Path, Path]:
+    """The model's demo checkpoint and its ONNX file at ``size``; the conversion's seconds go
+    into ``row``."""
+    checkpoint = make_demo_checkpoint(folder / f"{name}.msgpack", name)
+    onnx_file = folder / f"{name}.{size[0]}x{size[1]}.{iters}.onnx"
+    row["convert_s"] = convert(checkpoint, onnx_file, size, iters)
+    return checkpoint, onnx_file
+
+
+def error_line(error: Exception) -> str:
+    return f"{type(error).__name__}: {(str(error).strip().splitlines() or [''])[0]}"
+
+
 def check_model(name: str, folder: Path, size: tuple[int, int], iters: int) -> dict:
     """The row of one model: conversion, file size, ONNX-vs-JAX difference (or the error)."""
     row: dict = {"model": name}
     try:
-        checkpoint = make_demo_checkpoint(folder / f"{name}.msgpack", name)
-        onnx_file = folder / f"{name}.onnx"
-        row["convert_s"] = convert(checkpoint, onnx_file, size, iters)
+        checkpoint, onnx_file = demo_onnx(name, folder, size, iters, row)
         row["mib"] = onnx_file.stat().st_size / 2**20
         left, right = random_pair(*size)
         onnx_disp, _ = export.OnnxPredictor(onnx_file).run_padded(left, right)
@@ -88,7 +99,7 @@ def check_model(name: str, folder: Path, size: tuple[int, int], iters: int) -> d
         row["ok"] = bool(row["diff"] <= parity.FORWARD_TOL * max(1.0, row["max_disp"]))
     except Exception as error:  # one model's failure must not stop the others
         row["ok"] = False
-        row["error"] = f"{type(error).__name__}: {(str(error).strip().splitlines() or [''])[0]}"
+        row["error"] = error_line(error)
     return row
 
 
@@ -96,9 +107,7 @@ def time_model(name: str, folder: Path, size: tuple[int, int], iters: int) -> di
     """onnxruntime's and JAX's median forward seconds per pair after a warm-up."""
     row: dict = {"model": name}
     try:
-        checkpoint = make_demo_checkpoint(folder / f"{name}.msgpack", name)
-        onnx_file = folder / f"{name}.{size[0]}x{size[1]}.onnx"
-        row["convert_s"] = convert(checkpoint, onnx_file, size, iters)
+        checkpoint, onnx_file = demo_onnx(name, folder, size, iters, row)
         left, right = random_pair(*size)
         runner = export.OnnxPredictor(onnx_file)
         runner.run_padded(left, right)
@@ -114,7 +123,7 @@ def time_model(name: str, folder: Path, size: tuple[int, int], iters: int) -> di
         forward(loaded.variables, left, right)  # compiles and runs once
         row["jax_s"] = statistics.median(forward(loaded.variables, left, right).seconds for _ in range(REPEATS))
     except Exception as error:
-        row["error"] = f"{type(error).__name__}: {(str(error).strip().splitlines() or [''])[0]}"
+        row["error"] = error_line(error)
     return row
 
 

@@ -41,7 +41,7 @@ from selective_jax.parts.geometry import combined_geometry_volume
 from selective_jax.parts.layers import Dtype, conv, instance_norm
 from selective_jax.parts.mobilenet import FeatureNetwork
 from selective_jax.parts.refinement import prepare_stereo_pair, refinement_scan
-from selective_jax.parts.update import MASK_FEATURES, UpdateBlockSpec
+from selective_jax.parts.update import UpdateBlockSpec
 from selective_jax.parts.upsample import context_upsample
 
 FEATURE_FACTOR = 4  # the disparity is estimated at 1/4 resolution
@@ -156,7 +156,7 @@ class IGEVStereo(nn.Module):
 
         block = UpdateBlockSpec(cfg, "features", mask_scale=cfg.mask_feature_scale)
         height, width = init_disp.shape[1:]
-        mask0 = jnp.zeros((batch, height, width, MASK_FEATURES), dtype)
+        mask0 = jnp.zeros((batch, height, width, block.mask_channels), dtype)
         scan = refinement_scan(cfg, iters)(block, cfg.corr_radius, test_mode, dtype, name="refinement")
         (_, disp, mask_feat), per_iteration = scan((net, disp, mask0), context, geometry)
 
@@ -173,7 +173,7 @@ class IGEVStereo(nn.Module):
         disps, mask_feats = per_iteration
         disp_preds = upsample(
             disps.reshape(iters * batch, height, width),
-            mask_feats.reshape(iters * batch, height, width, MASK_FEATURES),
+            mask_feats.reshape(iters * batch, height, width, block.mask_channels),
             jnp.tile(stem_2x, (iters, 1, 1, 1)),
         )
         return {

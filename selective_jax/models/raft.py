@@ -190,7 +190,7 @@ class RAFTStereo(nn.Module):
 
         factor = cfg.downsample_factor
         block = UpdateBlockSpec(cfg, "convex", upsample_factor=factor, displacement_channels=cfg.motion_channels)
-        mask0 = jnp.zeros((batch, height, width, 9 * factor**2), dtype)
+        mask0 = jnp.zeros((batch, height, width, block.mask_channels), dtype)
         scan = refinement_scan(cfg, iters)(block, cfg.corr_radius, test_mode, dtype, name="refinement")
         (_, coords1, mask), per_iteration = scan((net, coords1, mask0), context, volume)
         refinement = (

@@ -104,6 +104,10 @@ class UpdateBlockSpec:
     mask_scale: float = CONVEX_MASK_SCALE
     displacement_channels: int = 1
 
+    @property
+    def mask_channels(self) -> int:
+        return 9 * self.upsample_factor**2 if self.mask == "convex" else MASK_FEATURES
+
 
 def level_schedule(n_levels: int, update_lone_level: bool, slow_fast: bool) -> list[tuple[int, ...]]:
     """The levels each pass of one refinement step updates, in order (coarsest first).
@@ -191,10 +195,9 @@ class MultiLevelUpdateBlock(nn.Module):
         if mask_wanted is None or self.is_initializing():
             mask = self.mask_head(finest)
         else:
-            channels = 9 * self.spec.upsample_factor**2 if self.spec.mask == "convex" else MASK_FEATURES
             mask = nn.cond(
                 mask_wanted, MultiLevelUpdateBlock.mask_head,
-                lambda _, h: jnp.zeros((*h.shape[:-1], channels), self.dtype), self, finest,
+                lambda _, h: jnp.zeros((*h.shape[:-1], self.spec.mask_channels), self.dtype), self, finest,
             )
         return tuple(net), mask, delta
 
@@ -202,7 +205,7 @@ class MultiLevelUpdateBlock(nn.Module):
         """The scaled upsampling mask from the finest hidden state."""
         if self.spec.mask == "convex":
             mask = nn.relu(conv(CONVEX_MASK_HIDDEN, kernel_size=3, dtype=self.dtype, name="mask_0")(finest))
-            mask = conv(9 * self.spec.upsample_factor**2, kernel_size=1, padding=0, dtype=self.dtype, name="mask_2")(mask)
+            mask = conv(self.spec.mask_channels, kernel_size=1, padding=0, dtype=self.dtype, name="mask_2")(mask)
         else:
-            mask = nn.relu(conv(MASK_FEATURES, kernel_size=3, dtype=self.dtype, name="mask_feat_4_0")(finest))
+            mask = nn.relu(conv(self.spec.mask_channels, kernel_size=3, dtype=self.dtype, name="mask_feat_4_0")(finest))
         return self.spec.mask_scale * mask
