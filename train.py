@@ -18,6 +18,7 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from selective_jax.errors import UserError
+from selective_jax.inference import prefer_memory_scheduler
 from selective_jax.training import distributed
 from selective_jax.training import trainer as training
 
@@ -74,6 +75,9 @@ _HEARTBEAT_TIMEOUT = flags.DEFINE_integer(
 def main(argv) -> int:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    # With the per-tap kernel gradients (layers.conv2d) XLA:CPU's concurrency-optimised
+    # schedule plans a Selective-RAFT step at 2.8x the memory (14.3 vs 5.1 GiB at 320x736).
+    prefer_memory_scheduler()
     quiet = not flags.FLAGS["verbosity"].present
     if quiet:
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO

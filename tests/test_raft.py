@@ -226,3 +226,54 @@ def test_fixture_manifest_matches_the_model_with_one_gru_level(raft_fixture):
 def test_config_json_round_trip():
     config = SELECTIVE_RAFT.config(n_gru_layers=2, dtype="bfloat16")
     assert RAFTConfig(**json.loads(json.dumps(config.__dict__))) == config
+
+
+@pytest.mark.parametrize(
+    "in_channels, out_channels, kernel, stride, padding, dilation",
+    [
+        (5, 7, (3, 3), (1, 1), ((1, 1), (1, 1)), (1, 1)),  # the window copy is of the input
+        (6, 6, (3, 3), (1, 1), ((1, 1), (1, 1)), (1, 1)),
+        (9, 4, (3, 3), (1, 1), ((1, 1), (1, 1)), (1, 1)),  # ... of the output gradient
+        (9, 4, (3, 5), (1, 1), ((0, 1), (2, 1)), (1, 1)),
+        (9, 4, (3, 3), (1, 1), ((2, 2), (2, 2)), (2, 2)),
+        (4, 6, (7, 7), (2, 2), ((3, 3), (3, 3)), (1, 1)),
+        (9, 4, (3, 3), (2, 1), ((1, 0), (0, 1)), (1, 1)),
+        (6, 3, (1, 1), (1, 1), ((0, 0), (0, 0)), (1, 1)),
+    ],
+)
+def test_conv_kernel_gradient_by_taps_is_the_convolutions_gradient(
+    in_channels, out_channels, kernel, stride, padding, dilation
+):
+    """The per-tap kernel gradient (CPU's default) against a float64 numpy sum of the
+    input window each tap meets times the output gradient; the input gradient and the
+    forward are XLA's own, so equal to the "xla" lowering's."""
+    from selective_jax.parts.layers import conv2d
+
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((2, 11, 13, in_channels))
+    weight = rng.standard_normal((*kernel, in_channels, out_channels))
+
+    def convolve(kernel_gradient):
+        return lambda x, w: conv2d(x, w, stride, padding, dilation, kernel_gradient)
+
+    inputs = jnp.asarray(x, jnp.float32), jnp.asarray(weight, jnp.float32)
+    out_grad = rng.standard_normal(jax.eval_shape(convolve("xla"), *inputs).shape)
+
+    def run(kernel_gradient):
+        outputs, vjp = jax.vjp(convolve(kernel_gradient), *inputs)
+        return outputs, *vjp(jnp.asarray(out_grad, jnp.float32))
+
+    y_taps, x_grad_taps, kernel_grad_taps = run("taps")
+    y_xla, x_grad_xla, kernel_grad_xla = run("xla")
+    padded = np.pad(x, ((0, 0), *padding, (0, 0)))
+    out_h, out_w = out_grad.shape[1:3]
+    expected = np.zeros_like(weight)
+    for i, j in np.ndindex(*kernel):
+        top, left = i * dilation[0], j * dilation[1]
+        window = padded[:, top:top + stride[0] * (out_h - 1) + 1:stride[0], left:left + stride[1] * (out_w - 1) + 1:stride[1]]
+        expected[i, j] = np.einsum("nhwc,nhwo->co", window, out_grad)
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(np.asarray(kernel_grad_taps), expected, atol=2e-6 * scale)
+    np.testing.assert_allclose(np.asarray(kernel_grad_xla), expected, atol=2e-6 * scale)
+    np.testing.assert_array_equal(np.asarray(y_taps), np.asarray(y_xla))
+    np.testing.assert_array_equal(np.asarray(x_grad_taps), np.asarray(x_grad_xla))

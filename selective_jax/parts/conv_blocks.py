@@ -22,7 +22,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.parts.layers import NORM_EPS, Dtype, conv, conv3d, frozen_batch_norm, instance_norm, resize_nearest
+from selective_jax.parts.layers import NORM_EPS, Dtype, conv, conv2d, conv3d, frozen_batch_norm, instance_norm, resize_nearest
 
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU()'s default negative slope
 BN_MOMENTUM = 0.1  # PyTorch's: running = (1 - momentum) * running + momentum * batch
@@ -83,8 +83,6 @@ class ConvTranspose(nn.Module):
             for n, m in zip(sizes, per_phase)
         ]
         x = jnp.pad(x, [(0, 0), *pads, (0, 0)])
-        spatial = "DHW"[-nd:]
-        numbers = (f"N{spatial}C", f"{spatial}IO", f"N{spatial}C")
         outputs = []
         for phase in itertools.product(range(s), repeat=nd):
             window = tuple(
@@ -95,10 +93,7 @@ class ConvTranspose(nn.Module):
             if nd == 3:
                 outputs.append(conv3d(x[(slice(None), *window)], sub_kernel, (1,) * 3, (0,) * 3, self.conv3d_lowering))
             else:
-                outputs.append(
-                    jax.lax.conv_general_dilated(x[(slice(None), *window)], sub_kernel, (1,) * nd, "VALID",
-                                                 dimension_numbers=numbers)
-                )
+                outputs.append(conv2d(x[(slice(None), *window)], sub_kernel))
         # (s**nd, B, *m, C) -> (B, m0, s, m1, s, ..., C) -> (B, s*m0, s*m1, ..., C)
         batch, channels = x.shape[0], self.features
         y = jnp.stack(outputs).reshape((s,) * nd + (batch, *per_phase, channels))

@@ -9,6 +9,7 @@ weights give the official outputs.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Sequence
 
 import flax.linen as nn
@@ -21,6 +22,7 @@ NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
 
 
 CONV3D_LOWERINGS = ("auto", "conv3d", "conv2d")
+KERNEL_GRADIENTS = ("auto", "xla", "taps")
 
 
 def conv(
@@ -61,7 +63,127 @@ def conv(
         kernel_dilation=_per_axis(dilation, ndim),
         dtype=dtype,
         param_dtype=jnp.float32,
+        conv_general_dilated=conv_general_dilated,
         name=name,
+    )
+
+
+def resolve_kernel_gradient(kernel_gradient: str) -> str:
+    """``"auto"``: ``"taps"`` on CPU, ``"xla"`` elsewhere. XLA:CPU computes a 2D
+    convolution's kernel gradient as a convolution whose window is the whole image, at
+    10-70 GFLOP/s (a 3x3 64 -> 64 conv at 320x736: 1.2-2 s, 5-40x its forward) and about 60x
+    slower again inside a rolled loop (jax-ml/jax#12868); as one matrix product per
+    kernel tap it runs 1.3-2x faster and as fast inside loops. cuDNN and TPUs have
+    their own kernels."""
+    if kernel_gradient not in KERNEL_GRADIENTS:
+        raise ValueError(f"kernel_gradient must be one of {KERNEL_GRADIENTS}, got {kernel_gradient!r}")
+    if kernel_gradient == "auto":
+        return "taps" if jax.default_backend() == "cpu" else "xla"
+    return kernel_gradient
+
+
+def conv2d(
+    x: jax.Array,
+    kernel: jax.Array,
+    strides: Sequence[int] = (1, 1),
+    padding: Sequence[tuple[int, int]] = ((0, 0), (0, 0)),
+    dilation: Sequence[int] = (1, 1),
+    kernel_gradient: str = "auto",
+) -> jax.Array:
+    """A 2D convolution, NHWC with an HWIO kernel (groups 1): ``lax.conv_general_dilated``
+    forward and input gradient; ``kernel_gradient`` "taps"
+    (:func:`resolve_kernel_gradient`) computes the kernel gradient as, for each tap
+    (i, j), the product of the output gradient and the input window that tap meets,
+    summed over batch and space: the same products summed in another order, accumulated
+    in at least float32."""
+    strides, dilation = tuple(strides), tuple(dilation)
+    padding = tuple((int(lo), int(hi)) for lo, hi in padding)
+    if resolve_kernel_gradient(kernel_gradient) == "taps":
+        return _conv2d_tap_gradient(x, kernel, strides, padding, dilation)
+    return _lax_conv2d(x, kernel, strides, padding, dilation)
+
+
+def _lax_conv2d(x, kernel, strides, padding, dilation):
+    return jax.lax.conv_general_dilated(
+        x, kernel, strides, padding, rhs_dilation=dilation, dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv2d_tap_gradient(x, kernel, strides, padding, dilation):
+    return _lax_conv2d(x, kernel, strides, padding, dilation)
+
+
+def _conv2d_tap_gradient_fwd(x, kernel, strides, padding, dilation):
+    return _lax_conv2d(x, kernel, strides, padding, dilation), (x, kernel)
+
+
+def _conv2d_tap_gradient_bwd(strides, padding, dilation, residuals, out_grad):
+    x, kernel = residuals
+    _, input_vjp = jax.vjp(lambda x: _lax_conv2d(x, kernel, strides, padding, dilation), x)
+    (x_grad,) = input_vjp(out_grad)
+    return x_grad, _kernel_gradient_by_taps(x, out_grad, kernel.shape, strides, padding, dilation).astype(kernel.dtype)
+
+
+def _kernel_gradient_by_taps(x, out_grad, kernel_shape, strides, padding, dilation):
+    """``sum over batch and output pixels p of x[s * p + tap] (outer) out_grad[p]``, one
+    matrix product per tap. The operand shifted per tap is a window copy; with stride 1
+    that can be the output gradient instead of the input (``out_grad[q - tap]`` against
+    ``x[q]``), the one with fewer channels, which moves less memory."""
+    kh, kw, in_channels, out_channels = kernel_shape
+    _, out_h, out_w, _ = out_grad.shape
+    _, in_h, in_w, _ = x.shape
+    accumulate = jnp.promote_types(x.dtype, jnp.float32)
+
+    def windows(array, pads, starts, size, step):
+        padded = jax.lax.pad(array, jnp.zeros((), array.dtype), ((0, 0, 0), (*pads[0], 0), (*pads[1], 0), (0, 0, 0)))
+        for top, left in starts:
+            yield padded[:, top:top + step[0] * (size[0] - 1) + 1:step[0], left:left + step[1] * (size[1] - 1) + 1:step[1]]
+
+    taps = [(i * dilation[0], j * dilation[1]) for i in range(kh) for j in range(kw)]
+    shift_out_grad = strides == (1, 1) and out_channels < in_channels
+    if shift_out_grad:
+        # out_grad[q - tap + pad_lo], zero outside the output, for every input pixel q.
+        low = [(k - 1) * d - p[0] for k, d, p in zip((kh, kw), dilation, padding)]
+        high = [p[0] + n - m for p, n, m in zip(padding, (in_h, in_w), (out_h, out_w))]
+        starts = [(low[0] + padding[0][0] - top, low[1] + padding[1][0] - left) for top, left in taps]
+        shifted = windows(out_grad, tuple(zip(low, high)), starts, (in_h, in_w), (1, 1))
+        fixed, channels = x.reshape(-1, in_channels), out_channels
+    else:
+        shifted = windows(x, padding, taps, (out_h, out_w), strides)
+        fixed, channels = out_grad.reshape(-1, out_channels), in_channels
+    # Each product is (out, in): the output gradient's rows on the left, XLA:CPU's fast order.
+    products = []
+    for window in shifted:
+        window = window.reshape(-1, channels)
+        lhs, rhs = (window, fixed) if shift_out_grad else (fixed, window)
+        products.append(jax.lax.dot_general(lhs, rhs, (((0,), (0,)), ((), ())), preferred_element_type=accumulate))
+    return jnp.stack(products).reshape(kh, kw, out_channels, in_channels).transpose(0, 1, 3, 2)
+
+
+_conv2d_tap_gradient.defvjp(_conv2d_tap_gradient_fwd, _conv2d_tap_gradient_bwd)
+
+_NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
+
+
+def conv_general_dilated(
+    lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None, dimension_numbers=None,
+    feature_group_count=1, precision=None,
+):
+    """``lax.conv_general_dilated``'s signature (``nn.Conv``'s ``conv_general_dilated``):
+    :func:`conv2d` for the 2D NHWC, groups-1, undilated-input, explicitly padded
+    convolutions this package builds, ``lax.conv_general_dilated`` for anything else."""
+    plain = (
+        lhs.ndim == 4 and feature_group_count == 1 and precision is None and not isinstance(padding, str)
+        and (lhs_dilation is None or tuple(lhs_dilation) == (1, 1))
+        and jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers)
+        == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC_HWIO)
+    )
+    if plain:
+        return conv2d(lhs, rhs, window_strides, padding, rhs_dilation or (1, 1))
+    return jax.lax.conv_general_dilated(
+        lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
+        dimension_numbers=dimension_numbers, feature_group_count=feature_group_count, precision=precision,
     )
 
 
@@ -97,9 +219,9 @@ def conv3d(x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Seq
     total = None
     for tap in range(kernel.shape[0]):
         planes = x[:, tap:tap + depth_stride * (out_depth - 1) + 1:depth_stride]
-        y = jax.lax.conv_general_dilated(
-            planes.reshape(batch * out_depth, height, width, channels), kernel[tap], tuple(strides[1:]),
-            [(p, p) for p in padding[1:]], dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        y = conv2d(
+            planes.reshape(batch * out_depth, height, width, channels), kernel[tap], strides[1:],
+            [(p, p) for p in padding[1:]],
         )
         total = y if total is None else total + y
     return total.reshape(batch, out_depth, *total.shape[1:])
