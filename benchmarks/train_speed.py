@@ -4,8 +4,8 @@
     python benchmarks/train_speed.py --batch 1 --remat off --warmup 0 --steps 1  # CPU
 
 --unroll auto (the default configuration) unrolls the iterations on CPU, where the rolled
-scan's step takes about an hour at full size (convolution gradients inside loops,
-jax-ml/jax#12868); --unroll off measures the rolled scan, on for unrolled everywhere.
+scan's step is slower (convolution gradients inside loops, jax-ml/jax#12868; 1.5x with the
+per-tap kernel gradients); --unroll off measures the rolled scan, on for unrolled everywhere.
 
 Each configuration runs in its own process so that its peak resident memory (from
 getrusage) is its own. Beside it, "XLA plan" is the compiled step's own figure
@@ -24,6 +24,8 @@ import sys
 
 CHILD = r"""
 import json, resource, sys, time
+from selective_jax.inference import prefer_memory_scheduler
+prefer_memory_scheduler()  # as train.py does, before JAX starts its backend
 import jax, jax.numpy as jnp, numpy as np
 from selective_jax.training import trainer as trainer_lib
 from selective_jax.models import get_model_spec

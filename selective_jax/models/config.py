@@ -97,11 +97,13 @@ class IterativeConfig:
         alive and the plan stays where it was.
       unroll_iterations: compile the refinement scan fully unrolled (True), rolled
         (False), or None: rolled, except in the training step on CPU, which unrolls.
-        XLA:CPU runs convolution gradients inside loop bodies many times slower than
-        outside (jax-ml/jax#12868; a Selective-RAFT step at 320x736 took over an hour
-        rolled against 117 s unrolled), while a rolled forward is as fast and compiles
-        in a time independent of the iteration count. Unrolling costs compile time
-        linear in the iteration count; accelerators need it nowhere.
+        XLA:CPU runs convolution kernel gradients inside loop bodies many times slower
+        than outside (jax-ml/jax#12868: a Selective-RAFT step at 320x736 took over an
+        hour rolled). With the per-tap kernel gradients of ``layers.conv2d`` (CPU's
+        default) a rolled 4-iteration step takes 59.7 s against 39.3 s unrolled, so CPU
+        training still unrolls, at compile time linear in the iteration count; a rolled
+        forward is as fast and compiles in a time independent of it. Accelerators
+        need unrolling nowhere.
       iteration_lowering: how the refinement iterations are traced: "scan" (Flax's
         ``nn.scan``, the default) or "lax_scan", a plain ``jax.lax.scan`` applying the
         same step to its variables (the same parameters and outputs, but the steps'
