@@ -23,6 +23,7 @@ NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
 
 CONV3D_LOWERINGS = ("auto", "conv3d", "conv2d")
 KERNEL_GRADIENTS = ("auto", "xla", "taps")
+_NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 
 
 def conv(
@@ -71,9 +72,9 @@ def conv(
 def resolve_kernel_gradient(kernel_gradient: str) -> str:
     """``"auto"``: ``"taps"`` on CPU, ``"xla"`` elsewhere. XLA:CPU computes a 2D
     convolution's kernel gradient as a convolution whose window is the whole image, at
-    10-70 GFLOP/s (a 3x3 64 -> 64 conv at 320x736: 1.2-2 s, 5-40x its forward) and about 60x
+    10-70 GFLOP/s (a 3x3 64 -> 64 conv at 320x736: 0.7-2 s against a 0.22 s forward) and about 60x
     slower again inside a rolled loop (jax-ml/jax#12868); as one matrix product per
-    kernel tap it runs 1.3-2x faster and as fast inside loops. cuDNN and TPUs have
+    kernel tap it runs 1.1-2.5x faster and as fast inside loops. cuDNN and TPUs have
     their own kernels."""
     if kernel_gradient not in KERNEL_GRADIENTS:
         raise ValueError(f"kernel_gradient must be one of {KERNEL_GRADIENTS}, got {kernel_gradient!r}")
@@ -105,7 +106,7 @@ def conv2d(
 
 def _lax_conv2d(x, kernel, strides, padding, dilation):
     return jax.lax.conv_general_dilated(
-        x, kernel, strides, padding, rhs_dilation=dilation, dimension_numbers=("NHWC", "HWIO", "NHWC")
+        x, kernel, strides, padding, rhs_dilation=dilation, dimension_numbers=_NHWC_HWIO
     )
 
 
@@ -162,8 +163,6 @@ def _kernel_gradient_by_taps(x, out_grad, kernel_shape, strides, padding, dilati
 
 
 _conv2d_tap_gradient.defvjp(_conv2d_tap_gradient_fwd, _conv2d_tap_gradient_bwd)
-
-_NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 
 
 def conv_general_dilated(
