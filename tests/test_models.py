@@ -15,12 +15,14 @@ import numpy as np
 import pytest
 import torch
 from flax import traverse_util
+from jax.extend.core import ClosedJaxpr, Jaxpr
 
 from selective_jax import convert, evaluation, parity, predict
 from selective_jax.errors import CheckpointError, ConfigError
 from selective_jax.models import official
 from selective_jax.models.__main__ import format_table
 from selective_jax.models.registry import MODELS, get_model_spec
+from selective_jax.parts import layers
 from selective_jax.parts.cells import ConvGRU, SelectiveRecurrentUnit
 from selective_jax.parts.context import RecurrentContext
 from selective_jax.parts.layers import group_norm
@@ -250,6 +252,68 @@ def _images(size: int = 64):
 def _predict(spec, config, variables, iters: int = 2):
     image1, image2 = _images()
     return jax.jit(lambda v: spec.build(config).apply(v, image1, image2, iters=iters)["disp_preds"])(variables)
+
+
+def test_kernel_gradient_auto_is_taps_on_cpu_where_preferred():
+    on_cpu = "taps" if jax.default_backend() == "cpu" else "xla"
+    assert layers.resolve_kernel_gradient("auto") == "xla"
+    with layers.prefer_tap_kernel_gradients():
+        assert layers.resolve_kernel_gradient("auto") == on_cpu
+        with layers.prefer_tap_kernel_gradients(False):  # an unrolled loop inside the step
+            assert layers.resolve_kernel_gradient("auto") == on_cpu
+        assert layers.resolve_kernel_gradient("xla") == "xla"
+    with layers.prefer_tap_kernel_gradients(False):
+        assert layers.resolve_kernel_gradient("auto") == "xla"
+    assert layers.resolve_kernel_gradient("taps") == "taps"
+    with pytest.raises(ValueError, match="kernel_gradient must be one of"):
+        layers.resolve_kernel_gradient("im2col")
+
+
+def _convolutions_by_kernel_gradient(jaxpr, counts=None) -> dict[str, int]:
+    """In a jaxpr: per-tap ``custom_vjp`` convolutions ("taps", as a forward pass holds
+    them), other convolutions ("xla"), and of those XLA's kernel gradients
+    ("xla_kernel_gradients": the input convolved with its batch and channel axes swapped)."""
+    counts = {"taps": 0, "xla": 0, "xla_kernel_gradients": 0} if counts is None else counts
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name.startswith("custom_vjp"):
+            counts["taps"] += 1
+            continue
+        if eqn.primitive.name == "conv_general_dilated":
+            counts["xla"] += 1
+            counts["xla_kernel_gradients"] += eqn.params["dimension_numbers"].lhs_spec[0] != 0
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (list, tuple)) else [param]:
+                if isinstance(sub, (ClosedJaxpr, Jaxpr)):
+                    _convolutions_by_kernel_gradient(getattr(sub, "jaxpr", sub), counts)
+    return counts
+
+
+@pytest.mark.parametrize("iteration_lowering", ["scan", "lax_scan"])
+def test_the_rolled_scan_and_the_training_step_take_per_tap_kernel_gradients_on_cpu(iteration_lowering):
+    """XLA:CPU's own kernel gradients are 7-60x slower inside a rolled loop: there the
+    update block's convolutions are the per-tap ``custom_vjp``, the encoders' are XLA's;
+    inside ``prefer_tap_kernel_gradients`` (the training step) every one is; unrolled
+    outside it, none."""
+    spec = get_model_spec("selective_raft")
+    image1, image2 = _images(32)
+
+    def convolutions(unroll, training_step=False):
+        config = spec.config(**{**TINY, "unroll_iterations": unroll}, iteration_lowering=iteration_lowering)
+        variables = jax.eval_shape(lambda: spec.init(config))
+
+        def forward(variables):
+            with layers.prefer_tap_kernel_gradients(training_step):
+                return spec.build(config).apply(variables, image1, image2, iters=2)["disp_preds"]
+
+        return _convolutions_by_kernel_gradient(jax.make_jaxpr(forward)(variables).jaxpr)
+
+    on_cpu = jax.default_backend() == "cpu"
+    assert convolutions(True)["taps"] == 0
+    rolled = convolutions(False)
+    assert (rolled["taps"] > 0 and rolled["xla"] > 0) is on_cpu
+    step = convolutions(True, training_step=True)
+    assert (step["taps"] > 0 and step["xla"] == 0) is on_cpu
+
 
 
 @pytest.mark.parametrize(

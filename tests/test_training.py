@@ -21,6 +21,7 @@ from selective_jax.models.registry import get_model_spec
 from selective_jax.training import trainer as training
 from selective_jax.training.loss import sequence_loss
 from tests.test_eval import random_variables
+from tests.test_models import _convolutions_by_kernel_gradient
 
 SELECTIVE_RAFT = get_model_spec("selective_raft")
 
@@ -138,6 +139,16 @@ def test_remat_and_unrolling_change_memory_not_the_gradient():
         assert other_loss == pytest.approx(loss, rel=1e-6), name
         for a, b in zip(grads, other_grads):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * scale, err_msg=name)
+
+
+def test_the_training_step_takes_per_tap_kernel_gradients_on_cpu():
+    """A step is compiled once and run many times: on CPU every convolution's kernel
+    gradient in it is the per-tap one (``layers.prefer_tap_kernel_gradients``)."""
+    trainer, state = _tiny_trainer()
+    jaxpr = jax.make_jaxpr(trainer.step)(state, trainer.global_batch(_synthetic_batch(0)))
+    counts = _convolutions_by_kernel_gradient(jaxpr.jaxpr)
+    assert counts["xla"] > 0  # forward and input gradients are XLA's
+    assert (counts["xla_kernel_gradients"] == 0) is (jax.default_backend() == "cpu"), counts
 
 
 def test_non_finite_step_freezes_the_state_and_names_the_step(tmp_path):

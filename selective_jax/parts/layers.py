@@ -9,8 +9,10 @@ weights give the official outputs.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import flax.linen as nn
 import jax
@@ -23,6 +25,7 @@ NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
 
 CONV3D_LOWERINGS = ("auto", "conv3d", "conv2d")
 KERNEL_GRADIENTS = ("auto", "xla", "taps")
+_PREFER_TAPS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=False)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 
 
@@ -69,17 +72,32 @@ def conv(
     )
 
 
+@contextlib.contextmanager
+def prefer_tap_kernel_gradients(prefer: bool = True) -> Iterator[None]:
+    """When ``prefer``, convolutions traced inside take ``kernel_gradient`` "auto" as
+    "taps" on CPU (:func:`resolve_kernel_gradient`): the training step, compiled once
+    and run many times, and the body of a rolled loop. Nested, a preference holds inside.
+    A trace-time setting: enter it inside the jitted function."""
+    token = _PREFER_TAPS.set(prefer or _PREFER_TAPS.get())
+    try:
+        yield
+    finally:
+        _PREFER_TAPS.reset(token)
+
+
 def resolve_kernel_gradient(kernel_gradient: str) -> str:
-    """``"auto"``: ``"taps"`` on CPU, ``"xla"`` elsewhere. XLA:CPU computes a 2D
-    convolution's kernel gradient as a convolution whose window is the whole image, at
-    10-70 GFLOP/s (a 3x3 64 -> 64 conv at 320x736: 0.7-2 s against a 0.22 s forward) and about 60x
-    slower again inside a rolled loop (jax-ml/jax#12868); as one matrix product per
-    kernel tap it runs 1.1-2.5x faster and as fast inside loops. cuDNN and TPUs have
-    their own kernels."""
+    """``"auto"``: ``"taps"`` on CPU inside :func:`prefer_tap_kernel_gradients`, ``"xla"``
+    otherwise. XLA:CPU computes a 2D convolution's kernel gradient as a convolution whose
+    window is the whole image, at 10-70 GFLOP/s (a 3x3 64 -> 64 conv at 320x736: 0.7-2 s
+    against a 0.22 s forward), and 7-60x slower again inside a rolled loop
+    (jax-ml/jax#12868); as one matrix product per kernel tap it runs 1.1-2.5x faster at
+    training sizes and as fast inside loops, but costs 0.1-0.3 s more to compile per
+    convolution, more than it saves in a run of a few steps (a test, a gradient check).
+    cuDNN and TPUs have their own kernels."""
     if kernel_gradient not in KERNEL_GRADIENTS:
         raise ValueError(f"kernel_gradient must be one of {KERNEL_GRADIENTS}, got {kernel_gradient!r}")
     if kernel_gradient == "auto":
-        return "taps" if jax.default_backend() == "cpu" else "xla"
+        return "taps" if jax.default_backend() == "cpu" and _PREFER_TAPS.get() else "xla"
     return kernel_gradient
 
 
