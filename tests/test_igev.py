@@ -22,7 +22,7 @@ from selective_jax.parts.aggregation import group_correlation_volume
 from selective_jax.parts.conv_blocks import BatchNorm3d, ConvTranspose
 from selective_jax.parts.correlation import lookup_row
 from selective_jax.parts.geometry import lookup_disparity_axis
-from selective_jax.parts.layers import CONV3D_LOWERINGS, conv
+from selective_jax.parts.layers import CONV3D_LOWERINGS, conv, conv3d
 from selective_jax.parts.mobilenet import FEATURE_GROUPS, DepthwiseConv3x3
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_igev.json"
@@ -210,6 +210,29 @@ def test_conv3d_matches_pytorch_semantics(lowering):
         np.testing.assert_allclose(np.moveaxis(np.asarray(y), -1, 1), expected, atol=1e-5)
     with pytest.raises(ValueError, match="conv3d_lowering must be one of"):
         conv(3, ndim=3, conv3d_lowering="conv1d").init(jax.random.PRNGKey(0), jnp.zeros((1, 3, 3, 3, 4)))
+
+
+@pytest.mark.parametrize("kernel, stride, pad, depth", [(3, 1, 1, 6), (3, 2, 1, 7), (1, 1, 0, 4), (4, 1, 0, 9)])
+def test_conv3d_in_blocks_of_planes_is_the_whole_volumes(kernel, stride, pad, depth):
+    """The "conv2d" lowering computing its output planes in blocks (as for volumes past
+    CONV3D_BLOCK_BYTES), batch 2: the same output and gradients as all planes at once."""
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.standard_normal((2, depth, 5, 6, 3)), jnp.float32)
+    weight = jnp.asarray(rng.standard_normal((kernel, 3, 3, 3, 4)), jnp.float32)
+    out_depth = (depth + 2 * pad - kernel) // stride + 1
+    plane_bytes = 2 * 4 * max(stride * 5 * 6 * 3, 5 * 6 * 4)
+
+    def convolve(block_bytes):
+        return lambda x, w: conv3d(x, w, (stride, 1, 1), (pad, 1, 1), "conv2d", block_bytes)
+
+    whole, whole_vjp = jax.vjp(convolve(None), x, weight)
+    out_grad = jnp.asarray(rng.standard_normal(whole.shape), jnp.float32)
+    assert whole.shape[1] == out_depth
+    for planes_per_block in sorted({1, out_depth // 2 or 1}):
+        blocked, blocked_vjp = jax.vjp(convolve(planes_per_block * plane_bytes), x, weight)
+        np.testing.assert_allclose(np.asarray(blocked), np.asarray(whole), rtol=1e-6, atol=1e-5)
+        for got, want in zip(blocked_vjp(out_grad), whole_vjp(out_grad)):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-5)
 
 
 def test_depthwise_conv_is_the_grouped_convolution():

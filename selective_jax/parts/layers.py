@@ -24,6 +24,7 @@ NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
 
 
 CONV3D_LOWERINGS = ("auto", "conv3d", "conv2d")
+CONV3D_BLOCK_BYTES = 256 * 2**20  # the planes of output a "conv2d"-lowered 3D conv computes at once
 KERNEL_GRADIENTS = ("auto", "xla", "taps")
 _PREFER_TAPS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=False)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
@@ -216,26 +217,70 @@ def resolve_conv3d_lowering(lowering: str) -> str:
     return lowering
 
 
-def conv3d(x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Sequence[int], lowering: str) -> jax.Array:
+def conv3d(
+    x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Sequence[int], lowering: str,
+    block_bytes: int | None = None,
+) -> jax.Array:
     """A 3D convolution, NDHWC with a DHWIO kernel, symmetric zero ``padding`` per axis.
 
     ``lowering`` "conv2d" (:func:`resolve_conv3d_lowering`): the sum over the kernel's
     depth taps of 2D convolutions of the depth-strided input planes, depth folded into
-    the batch: the same products summed in another order.
+    the batch: the same products summed in another order. Where the output's planes take
+    more than ``block_bytes`` (default ``CONV3D_BLOCK_BYTES``), they are computed in
+    blocks by a loop, each block from the input planes it reads (zeros past either end):
+    then neither a padded copy of the volume nor a depth-shifted copy per tap is alive,
+    which at full Middlebury resolution are 2 GiB each.
     """
     if resolve_conv3d_lowering(lowering) == "conv3d":
         return jax.lax.conv_general_dilated(
             x, kernel, tuple(strides), [(p, p) for p in padding], dimension_numbers=("NDHWC", "DHWIO", "NDHWC")
         )
     depth_stride, depth_pad = strides[0], padding[0]
-    x = jnp.pad(x, ((0, 0), (depth_pad, depth_pad), (0, 0), (0, 0), (0, 0)))
     batch, depth, height, width, channels = x.shape
-    out_depth = (depth - kernel.shape[0]) // depth_stride + 1
+    out_depth = (depth + 2 * depth_pad - kernel.shape[0]) // depth_stride + 1
     if out_depth < 1:
-        raise ValueError(f"3D convolution of depth {depth} (padded) with a depth-{kernel.shape[0]} kernel")
+        raise ValueError(f"3D convolution of depth {depth + 2 * depth_pad} (padded) with a depth-{kernel.shape[0]} kernel")
+    limit = CONV3D_BLOCK_BYTES if block_bytes is None else block_bytes
+    per_block = _planes_per_block(x, kernel, strides, padding, out_depth, limit)
+    if per_block == out_depth:
+        padded = jnp.pad(x, ((0, 0), (depth_pad, depth_pad), (0, 0), (0, 0), (0, 0)))
+        return _conv3d_over_depth_taps(padded, kernel, strides, padding)
+    blocks = out_depth // per_block
+    window = (per_block - 1) * depth_stride + kernel.shape[0]
+    flat = x.reshape(batch * depth, height, width, channels)
+
+    def block(index):
+        item, first = index // blocks, (index % blocks) * per_block * depth_stride - depth_pad
+        planes = first + jnp.arange(window)
+        inside = ((planes >= 0) & (planes < depth))[:, None, None, None]
+        window_planes = jnp.where(inside, jnp.take(flat, item * depth + jnp.clip(planes, 0, depth - 1), axis=0), 0)
+        return _conv3d_over_depth_taps(window_planes[None], kernel, strides, padding)[0]
+
+    with prefer_tap_kernel_gradients():  # a rolled loop
+        out = jax.lax.map(block, jnp.arange(batch * blocks))
+    return out.reshape(batch, out_depth, *out.shape[2:])
+
+
+def _planes_per_block(x, kernel, strides, padding, out_depth: int, limit: int) -> int:
+    """The most output planes, a divisor of ``out_depth``, whose input and output planes
+    take at most ``limit`` bytes; all of them for a symbolic size (jax.export), which
+    cannot be compared with the limit."""
+    if not all(isinstance(size, int) for size in x.shape):
+        return out_depth
+    batch, _, height, width, channels = x.shape
+    out_h, out_w = [(n + 2 * p - k) // s + 1 for n, p, k, s in zip((height, width), padding[1:], kernel.shape[1:3], strides[1:])]
+    plane_bytes = batch * x.dtype.itemsize * max(strides[0] * height * width * channels, out_h * out_w * kernel.shape[-1])
+    return max([n for n in range(1, out_depth + 1) if out_depth % n == 0 and n * plane_bytes <= limit] or [1])
+
+
+def _conv3d_over_depth_taps(padded: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Sequence[int]):
+    """:func:`conv3d` "conv2d" of an input already zero-padded in depth."""
+    depth_stride = strides[0]
+    batch, depth, height, width, channels = padded.shape
+    out_depth = (depth - kernel.shape[0]) // depth_stride + 1
     total = None
     for tap in range(kernel.shape[0]):
-        planes = x[:, tap:tap + depth_stride * (out_depth - 1) + 1:depth_stride]
+        planes = padded[:, tap:tap + depth_stride * (out_depth - 1) + 1:depth_stride]
         y = conv2d(
             planes.reshape(batch * out_depth, height, width, channels), kernel[tap], strides[1:],
             [(p, p) for p in padding[1:]],
