@@ -220,7 +220,7 @@ def test_conv3d_in_blocks_of_planes_is_the_whole_volumes(kernel, stride, pad, de
     x = jnp.asarray(rng.standard_normal((2, depth, 5, 6, 3)), jnp.float32)
     weight = jnp.asarray(rng.standard_normal((kernel, 3, 3, 3, 4)), jnp.float32)
     out_depth = (depth + 2 * pad - kernel) // stride + 1
-    plane_bytes = 2 * 4 * max(stride * 5 * 6 * 3, 5 * 6 * 4)
+    plane_bytes = 4 * max(stride * 5 * 6 * 3, 5 * 6 * 4)  # per batch item
 
     def convolve(block_bytes):
         return lambda x, w: conv3d(x, w, (stride, 1, 1), (pad, 1, 1), "conv2d", block_bytes)

@@ -24,7 +24,7 @@ NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
 
 
 CONV3D_LOWERINGS = ("auto", "conv3d", "conv2d")
-CONV3D_BLOCK_BYTES = 256 * 2**20  # the planes of output a "conv2d"-lowered 3D conv computes at once
+CONV3D_BLOCK_BYTES = 256 * 2**20  # the planes of output (per batch item) a "conv2d"-lowered 3D conv computes at once
 KERNEL_GRADIENTS = ("auto", "xla", "taps")
 _PREFER_TAPS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=False)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
@@ -262,14 +262,14 @@ def conv3d(
 
 
 def _planes_per_block(x, kernel, strides, padding, out_depth: int, limit: int) -> int:
-    """The most output planes, a divisor of ``out_depth``, whose input and output planes
-    take at most ``limit`` bytes; all of them for a symbolic size (jax.export), which
-    cannot be compared with the limit."""
+    """The most output planes of one batch item, a divisor of ``out_depth``, whose input
+    and output planes take at most ``limit`` bytes; all of them for a symbolic size
+    (jax.export), which cannot be compared with the limit."""
     if not all(isinstance(size, int) for size in x.shape):
         return out_depth
-    batch, _, height, width, channels = x.shape
+    _, _, height, width, channels = x.shape
     out_h, out_w = [(n + 2 * p - k) // s + 1 for n, p, k, s in zip((height, width), padding[1:], kernel.shape[1:3], strides[1:])]
-    plane_bytes = batch * x.dtype.itemsize * max(strides[0] * height * width * channels, out_h * out_w * kernel.shape[-1])
+    plane_bytes = x.dtype.itemsize * max(strides[0] * height * width * channels, out_h * out_w * kernel.shape[-1])
     return max([n for n in range(1, out_depth + 1) if out_depth % n == 0 and n * plane_bytes <= limit] or [1])
 
 
