@@ -315,7 +315,6 @@ def test_the_rolled_scan_and_the_training_step_take_per_tap_kernel_gradients_on_
     assert (step["taps"] > 0 and step["xla"] == 0) is on_cpu
 
 
-
 @pytest.mark.parametrize(
     "options",
     [

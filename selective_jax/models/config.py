@@ -100,10 +100,10 @@ class IterativeConfig:
         XLA:CPU runs convolution kernel gradients inside loop bodies many times slower
         than outside (jax-ml/jax#12868: a Selective-RAFT step at 320x736 took over an
         hour rolled). With the per-tap kernel gradients of ``layers.conv2d`` (on CPU in
-        the training step and in rolled loops) a rolled 4-iteration step takes 59.7 s against 39.3 s unrolled, so CPU
-        training still unrolls, at compile time linear in the iteration count; a rolled
-        forward is as fast and compiles in a time independent of it. Accelerators
-        need unrolling nowhere.
+        the training step and in rolled loops) a rolled 4-iteration step takes 59.7 s
+        against 39.3 s unrolled, so CPU training still unrolls, at compile time linear
+        in the iteration count; a rolled forward is as fast and compiles in a time
+        independent of it. Accelerators need unrolling nowhere.
       iteration_lowering: how the refinement iterations are traced: "scan" (Flax's
         ``nn.scan``, the default) or "lax_scan", a plain ``jax.lax.scan`` applying the
         same step to its variables (the same parameters and outputs, but the steps'
