@@ -14,7 +14,10 @@ Rows, each for Selective-RAFT and Selective-IGEV, random weights and random imag
 * ``forward``: test-mode forward, --size (384x512), --iters (32), float32, median of
   --repeats timed calls after one untimed call (the port's compiles);
 * ``bf16``: the same in bfloat16: ``torch.autocast('cpu', torch.bfloat16)`` against the
-  port's ``dtype="bfloat16"`` (``--precision bfloat16``);
+  port's ``dtype="bfloat16"`` (``--precision bfloat16``). On a CPU without bfloat16
+  instructions (AVX512-BF16, AMX) torch's bfloat16 convolutions take a slow reference path
+  (on an AVX2-only EPYC a 3x3 128 -> 128 conv at 96x128: 12.3 s against 30 ms in float32), and
+  the official side runs for hours: ``--timeout`` cuts it off and the row gives a bound;
 * ``train``: one training step at --train-size (320x736), 22 iterations: forward, sequence loss,
   backward, gradient clipping at 1.0, AdamW (the port: its jitted ``train_step``, in the
   default configuration), median of --repeats steps after one untimed step;
@@ -23,7 +26,8 @@ Rows, each for Selective-RAFT and Selective-IGEV, random weights and random imag
 
 Every measurement runs in its own process, one after the other (``torch.set_num_threads``
 and XLA both get the machine's cores), so that its peak resident memory (getrusage) is
-its own; a failure (out of memory) is reported in its row. Check ``uptime`` first: on a
+its own; a failure (out of memory) is reported in its row, and so is a measurement cut off
+after ``--timeout`` seconds (its time as a lower bound). Check ``uptime`` first: on a
 loaded machine every time stretches, and only memory stays comparable.
 """
 
@@ -220,12 +224,37 @@ def measure(side: str, name: str, row: str, args) -> dict:
     command = [sys.executable, __file__, "--child", side, name, row, "--official", str(args.official),
                "--size", *map(str, args.size), "--iters", str(args.iters), "--repeats", str(args.repeats),
                "--train-size", *map(str, args.train_size), "--full-size", *map(str, args.full_size)]
-    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    try:
+        result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=args.timeout)
+    except subprocess.TimeoutExpired:
+        return {"timeout": args.timeout, "peak_gib": float("nan")}
     lines = result.stdout.strip().splitlines()
     if result.returncode or not lines:
         reason = (result.stderr.strip().splitlines() or ["no output"])[-1]
         return {"error": reason[:120], "peak_gib": float("nan")}
     return json.loads(lines[-1])
+
+
+def time_cell(figures: dict) -> str:
+    if "error" in figures:
+        return f"{'failed':>10} {'':>6}"
+    if "timeout" in figures:  # a measurement cut off: its time is at least the limit
+        return f"{'>' + format(figures['timeout'], '.0f'):>10} {'':>6}"
+    return f"{figures['seconds']:10.2f} {figures['peak_gib']:6.2f}"
+
+
+def time_ratio(official: dict, port: dict) -> str:
+    if "seconds" not in port or "error" in official:
+        return ""
+    if "timeout" in official:
+        return f"<{port['seconds'] / official['timeout']:.2f}x"
+    return f"{port['seconds'] / official['seconds']:.2f}x"
+
+
+def memory_ratio(official: dict, port: dict) -> str:
+    if "seconds" not in port or "seconds" not in official:
+        return ""
+    return f"{port['peak_gib'] / official['peak_gib']:.2f}x"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -238,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-size", type=int, nargs=2, default=(320, 736), metavar=("H", "W"))
     parser.add_argument("--full-size", type=int, nargs=2, default=(1984, 2880), metavar=("H", "W"))
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--timeout", type=float, default=1800.0,
+                        help="seconds one measurement may take; a slower one is reported as a lower bound")
     parser.add_argument("--child", nargs=3, metavar=("SIDE", "MODEL", "ROW"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
@@ -263,17 +294,15 @@ def main(argv: list[str] | None = None) -> int:
             height, width, iters = row_shape(row, args)
             official = measure("official", name, row, args)
             port = measure("port", name, row, args)
-            cells = []
-            for figures in (official, port):
-                cells.append(f"{'failed':>10} {'':>6}" if "error" in figures else
-                             f"{figures['seconds']:10.2f} {figures['peak_gib']:6.2f}")
-            ratios = (f"{port['seconds'] / official['seconds']:10.2f}x {port['peak_gib'] / official['peak_gib']:11.2f}x"
-                      if "error" not in official and "error" not in port else f"{'':>10} {'':>12}")
+            cells = [time_cell(figures) for figures in (official, port)]
+            ratios = f"{time_ratio(official, port):>11} {memory_ratio(official, port):>12}"
             print(f"{row:<8} {name:<15} {f'{height}x{width}, {iters}':<14} {cells[0]} {cells[1]} "
                   f"{ratios} {port.get('compile_s', float('nan')):14.1f}", flush=True)
             for side, figures in (("official", official), ("port", port)):
                 if "error" in figures:
                     print(f"    {side}: {figures['error']}")
+                if "timeout" in figures:
+                    print(f"    {side}: stopped after {figures['timeout']:.0f} s (--timeout)")
     return 0
 
 
