@@ -235,7 +235,7 @@ def measure(side: str, name: str, row: str, args) -> dict:
     return json.loads(lines[-1])
 
 
-def time_cell(figures: dict) -> str:
+def measurement_cell(figures: dict) -> str:
     if "error" in figures:
         return f"{'failed':>10} {'':>6}"
     if "timeout" in figures:  # a measurement cut off: its time is at least the limit
@@ -294,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
             height, width, iters = row_shape(row, args)
             official = measure("official", name, row, args)
             port = measure("port", name, row, args)
-            cells = [time_cell(figures) for figures in (official, port)]
+            cells = [measurement_cell(figures) for figures in (official, port)]
             ratios = f"{time_ratio(official, port):>11} {memory_ratio(official, port):>12}"
             print(f"{row:<8} {name:<15} {f'{height}x{width}, {iters}':<14} {cells[0]} {cells[1]} "
                   f"{ratios} {port.get('compile_s', float('nan')):14.1f}", flush=True)
