@@ -228,6 +228,7 @@ def test_config_json_round_trip():
     assert RAFTConfig(**json.loads(json.dumps(config.__dict__))) == config
 
 
+@pytest.mark.parametrize("form", ["per_tap", "patches", "patches_by_rows"])
 @pytest.mark.parametrize(
     "in_channels, out_channels, kernel, stride, padding, dilation",
     [
@@ -242,19 +243,22 @@ def test_config_json_round_trip():
     ],
 )
 def test_conv_kernel_gradient_by_taps_is_the_convolutions_gradient(
-    in_channels, out_channels, kernel, stride, padding, dilation
+    monkeypatch, form, in_channels, out_channels, kernel, stride, padding, dilation
 ):
-    """The per-tap kernel gradient (CPU's default) against a float64 numpy sum of the
-    input window each tap meets times the output gradient; the input gradient and the
-    forward are XLA's own, so equal to the "xla" lowering's."""
-    from selective_jax.parts.layers import conv2d
+    """The "taps" kernel gradient (CPU's training default), per tap or by input patches
+    (all at once, or one output row at a time), against a float64 numpy sum of the input
+    window each tap meets times the output gradient; the input gradient and the forward
+    are XLA's own, so equal to the "xla" lowering's."""
+    from selective_jax.parts import layers
 
+    monkeypatch.setattr(layers, "PATCH_MAX_COLUMNS", 0 if form == "per_tap" else layers.PATCH_MAX_COLUMNS)
+    monkeypatch.setattr(layers, "PATCH_BLOCK_BYTES", 1 if form == "patches_by_rows" else layers.PATCH_BLOCK_BYTES)
     rng = np.random.default_rng(3)
     x = rng.standard_normal((2, 11, 13, in_channels))
     weight = rng.standard_normal((*kernel, in_channels, out_channels))
 
     def convolve(kernel_gradient):
-        return lambda x, w: conv2d(x, w, stride, padding, dilation, kernel_gradient)
+        return lambda x, w: layers.conv2d(x, w, stride, padding, dilation, kernel_gradient)
 
     inputs = jnp.asarray(x, jnp.float32), jnp.asarray(weight, jnp.float32)
     out_grad = rng.standard_normal(jax.eval_shape(convolve("xla"), *inputs).shape)

@@ -26,6 +26,8 @@ NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
 CONV3D_LOWERINGS = ("auto", "conv3d", "conv2d")
 CONV3D_BLOCK_BYTES = 256 * 2**20  # the planes of output (per batch item) a "conv2d"-lowered 3D conv computes at once
 KERNEL_GRADIENTS = ("auto", "xla", "taps")
+PATCH_MAX_COLUMNS = 1024  # kernel taps x input channels up to which "taps" takes its patches form
+PATCH_BLOCK_BYTES = 4 * 2**20  # the input patches one step of that form builds
 _PREFER_TAPS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=False)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 
@@ -91,10 +93,11 @@ def resolve_kernel_gradient(kernel_gradient: str) -> str:
     otherwise. XLA:CPU computes a 2D convolution's kernel gradient as a convolution whose
     window is the whole image, at 10-70 GFLOP/s (a 3x3 64 -> 64 conv at 320x736: 0.7-2 s
     against a 0.22 s forward), and 7-60x slower again inside a rolled loop
-    (jax-ml/jax#12868); as one matrix product per kernel tap it runs 1.1-2.5x faster at
-    training sizes and as fast inside loops, but costs 0.1-0.3 s more to compile per
-    convolution, more than it saves in a run of a few steps (a test, a gradient check).
-    cuDNN and TPUs have their own kernels."""
+    (jax-ml/jax#12868); as matrix products (one per kernel tap, or per block of rows
+    of input patches where a tap has few channels) it runs 1.5-6x faster at training sizes
+    and as fast inside loops, but costs 0.1-0.3 s more to compile per convolution, more
+    than it saves in a run of a few steps (a test, a gradient check). cuDNN and TPUs have
+    their own kernels."""
     if kernel_gradient not in KERNEL_GRADIENTS:
         raise ValueError(f"kernel_gradient must be one of {KERNEL_GRADIENTS}, got {kernel_gradient!r}")
     if kernel_gradient == "auto":
@@ -149,11 +152,14 @@ def _kernel_gradient_by_taps(x, out_grad, kernel_shape, strides, padding, dilati
     """``sum over batch and output pixels p of x[s * p + tap] (outer) out_grad[p]``, one
     matrix product per tap. The operand shifted per tap is a window copy; with stride 1
     that can be the output gradient instead of the input (``out_grad[q - tap]`` against
-    ``x[q]``), the one with fewer channels, which moves less memory."""
+    ``x[q]``), the one with fewer channels, which moves less memory. Up to
+    ``PATCH_MAX_COLUMNS`` taps x input channels, :func:`_kernel_gradient_by_patches`."""
     kh, kw, in_channels, out_channels = kernel_shape
     _, out_h, out_w, _ = out_grad.shape
     _, in_h, in_w, _ = x.shape
     accumulate = jnp.promote_types(x.dtype, jnp.float32)
+    if 1 < kh * kw and kh * kw * in_channels <= PATCH_MAX_COLUMNS:
+        return _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dilation)
 
     def windows(array, pads, starts, size, step):
         padded = jax.lax.pad(array, jnp.zeros((), array.dtype), ((0, 0, 0), (*pads[0], 0), (*pads[1], 0), (0, 0, 0)))
@@ -179,6 +185,36 @@ def _kernel_gradient_by_taps(x, out_grad, kernel_shape, strides, padding, dilati
         lhs, rhs = (window, fixed) if shift_out_grad else (fixed, window)
         products.append(jax.lax.dot_general(lhs, rhs, (((0,), (0,)), ((), ())), preferred_element_type=accumulate))
     return jnp.stack(products).reshape(kh, kw, out_channels, in_channels).transpose(0, 1, 3, 2)
+
+
+def _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dilation):
+    """:func:`_kernel_gradient_by_taps` for few input channels per tap: a loop over
+    blocks of output rows, each one product of the block's output gradient and its
+    input patches (every tap's window side by side, ``PATCH_BLOCK_BYTES`` at most), summed.
+    A per-tap product with few channels on both sides runs far below the CPU's speed
+    (a 7x7 3 -> 64 convolution at 320x736: 0.7 s against 0.09 s; 3x3 64 -> 64: 0.7 against
+    0.4 s), and all patches at once would be the input times the taps in memory."""
+    kh, kw, in_channels, out_channels = kernel_shape
+    batch, out_h, out_w, _ = out_grad.shape
+    accumulate = jnp.promote_types(x.dtype, jnp.float32)
+    padded = jax.lax.pad(x, jnp.zeros((), x.dtype), ((0, 0, 0), (*padding[0], 0), (*padding[1], 0), (0, 0, 0)))
+    row_bytes = batch * out_w * kh * kw * in_channels * x.dtype.itemsize
+    rows = max([r for r in range(1, out_h + 1) if out_h % r == 0 and r * row_bytes <= PATCH_BLOCK_BYTES] or [1])
+    span = strides[0] * (rows - 1) + dilation[0] * (kh - 1) + 1  # the padded input rows one block reads
+
+    def add_block(index, total):
+        inputs = jax.lax.dynamic_slice_in_dim(padded, index * rows * strides[0], span, axis=1)
+        grads = jax.lax.dynamic_slice_in_dim(out_grad, index * rows, rows, axis=1).reshape(-1, out_channels)
+        windows = [
+            inputs[:, i * dilation[0]:i * dilation[0] + strides[0] * (rows - 1) + 1:strides[0],
+                   j * dilation[1]:j * dilation[1] + strides[1] * (out_w - 1) + 1:strides[1]]
+            for i in range(kh) for j in range(kw)
+        ]
+        patches = jnp.concatenate(windows, axis=-1).reshape(-1, kh * kw * in_channels)
+        return total + jax.lax.dot_general(grads, patches, (((0,), (0,)), ((), ())), preferred_element_type=accumulate)
+
+    total = jax.lax.fori_loop(0, out_h // rows, add_block, jnp.zeros((out_channels, kh * kw * in_channels), accumulate))
+    return total.reshape(out_channels, kh, kw, in_channels).transpose(1, 2, 3, 0)
 
 
 _conv2d_tap_gradient.defvjp(_conv2d_tap_gradient_fwd, _conv2d_tap_gradient_bwd)
