@@ -215,7 +215,9 @@ def test_conv3d_matches_pytorch_semantics(lowering):
 @pytest.mark.parametrize("kernel, stride, pad, depth", [(3, 1, 1, 6), (3, 2, 1, 7), (1, 1, 0, 4), (4, 1, 0, 9)])
 def test_conv3d_in_blocks_of_planes_is_the_whole_volumes(kernel, stride, pad, depth):
     """The "conv2d" lowering computing its output planes in blocks (as for volumes past
-    CONV3D_BLOCK_BYTES), batch 2: the same output and gradients as all planes at once."""
+    CONV3D_BLOCK_BYTES), batch 2: the same output and gradients as all planes at once, to
+    float32 rounding of the gradients' scale (the blocks' loop takes the CPU's matrix-product
+    kernel gradients, the whole volume XLA's: the same sums in another order)."""
     rng = np.random.default_rng(4)
     x = jnp.asarray(rng.standard_normal((2, depth, 5, 6, 3)), jnp.float32)
     weight = jnp.asarray(rng.standard_normal((kernel, 3, 3, 3, 4)), jnp.float32)
@@ -232,7 +234,8 @@ def test_conv3d_in_blocks_of_planes_is_the_whole_volumes(kernel, stride, pad, de
         blocked, blocked_vjp = jax.vjp(convolve(planes_per_block * plane_bytes), x, weight)
         np.testing.assert_allclose(np.asarray(blocked), np.asarray(whole), rtol=1e-6, atol=1e-5)
         for got, want in zip(blocked_vjp(out_grad), whole_vjp(out_grad)):
-            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-5)
+            scale = float(np.abs(np.asarray(want)).max())
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=2e-6 * scale)
 
 
 def test_depthwise_conv_is_the_grouped_convolution():
