@@ -145,26 +145,36 @@ def _conv2d_tap_gradient_bwd(strides, padding, dilation, residuals, out_grad):
     x, kernel = residuals
     _, input_vjp = jax.vjp(lambda x: _lax_conv2d(x, kernel, strides, padding, dilation), x)
     (x_grad,) = input_vjp(out_grad)
-    return x_grad, _kernel_gradient_by_taps(x, out_grad, kernel.shape, strides, padding, dilation).astype(kernel.dtype)
+    kh, kw, in_channels, _ = kernel.shape
+    few_channels = 1 < kh * kw and kh * kw * in_channels <= PATCH_MAX_COLUMNS
+    kernel_gradient = _kernel_gradient_by_patches if few_channels else _kernel_gradient_by_taps
+    return x_grad, kernel_gradient(x, out_grad, kernel.shape, strides, padding, dilation).astype(kernel.dtype)
+
+
+def _pad_spatial(array, pads):
+    """``array`` (NHWC) zero-padded by ``pads`` ((lo, hi) per spatial axis)."""
+    return jax.lax.pad(array, jnp.zeros((), array.dtype), ((0, 0, 0), (*pads[0], 0), (*pads[1], 0), (0, 0, 0)))
+
+
+def _strided_window(array, top, left, size, step):
+    """``array[:, top + step[0] * a, left + step[1] * b]`` for ``a, b`` in ``size``."""
+    return array[:, top:top + step[0] * (size[0] - 1) + 1:step[0], left:left + step[1] * (size[1] - 1) + 1:step[1]]
 
 
 def _kernel_gradient_by_taps(x, out_grad, kernel_shape, strides, padding, dilation):
     """``sum over batch and output pixels p of x[s * p + tap] (outer) out_grad[p]``, one
     matrix product per tap. The operand shifted per tap is a window copy; with stride 1
     that can be the output gradient instead of the input (``out_grad[q - tap]`` against
-    ``x[q]``), the one with fewer channels, which moves less memory. Up to
-    ``PATCH_MAX_COLUMNS`` taps x input channels, :func:`_kernel_gradient_by_patches`."""
+    ``x[q]``), the one with fewer channels, which moves less memory."""
     kh, kw, in_channels, out_channels = kernel_shape
     _, out_h, out_w, _ = out_grad.shape
     _, in_h, in_w, _ = x.shape
     accumulate = jnp.promote_types(x.dtype, jnp.float32)
-    if 1 < kh * kw and kh * kw * in_channels <= PATCH_MAX_COLUMNS:
-        return _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dilation)
 
     def windows(array, pads, starts, size, step):
-        padded = jax.lax.pad(array, jnp.zeros((), array.dtype), ((0, 0, 0), (*pads[0], 0), (*pads[1], 0), (0, 0, 0)))
+        padded = _pad_spatial(array, pads)
         for top, left in starts:
-            yield padded[:, top:top + step[0] * (size[0] - 1) + 1:step[0], left:left + step[1] * (size[1] - 1) + 1:step[1]]
+            yield _strided_window(padded, top, left, size, step)
 
     taps = [(i * dilation[0], j * dilation[1]) for i in range(kh) for j in range(kw)]
     shift_out_grad = strides == (1, 1) and out_channels < in_channels
@@ -188,7 +198,8 @@ def _kernel_gradient_by_taps(x, out_grad, kernel_shape, strides, padding, dilati
 
 
 def _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dilation):
-    """:func:`_kernel_gradient_by_taps` for few input channels per tap: a loop over
+    """:func:`_kernel_gradient_by_taps` where kernel taps x input channels are at most
+    ``PATCH_MAX_COLUMNS`` (few input channels per tap): a loop over
     blocks of output rows, each one product of the block's output gradient and its
     input patches (every tap's window side by side, ``PATCH_BLOCK_BYTES`` at most), summed.
     A per-tap product with few channels on both sides runs far below the CPU's speed
@@ -197,7 +208,7 @@ def _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dil
     kh, kw, in_channels, out_channels = kernel_shape
     batch, out_h, out_w, _ = out_grad.shape
     accumulate = jnp.promote_types(x.dtype, jnp.float32)
-    padded = jax.lax.pad(x, jnp.zeros((), x.dtype), ((0, 0, 0), (*padding[0], 0), (*padding[1], 0), (0, 0, 0)))
+    padded = _pad_spatial(x, padding)
     row_bytes = batch * out_w * kh * kw * in_channels * x.dtype.itemsize
     rows = max([r for r in range(1, out_h + 1) if out_h % r == 0 and r * row_bytes <= PATCH_BLOCK_BYTES] or [1])
     span = strides[0] * (rows - 1) + dilation[0] * (kh - 1) + 1  # the padded input rows one block reads
@@ -206,8 +217,7 @@ def _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dil
         inputs = jax.lax.dynamic_slice_in_dim(padded, index * rows * strides[0], span, axis=1)
         grads = jax.lax.dynamic_slice_in_dim(out_grad, index * rows, rows, axis=1).reshape(-1, out_channels)
         windows = [
-            inputs[:, i * dilation[0]:i * dilation[0] + strides[0] * (rows - 1) + 1:strides[0],
-                   j * dilation[1]:j * dilation[1] + strides[1] * (out_w - 1) + 1:strides[1]]
+            _strided_window(inputs, i * dilation[0], j * dilation[1], (rows, out_w), strides)
             for i in range(kh) for j in range(kw)
         ]
         patches = jnp.concatenate(windows, axis=-1).reshape(-1, kh * kw * in_channels)
