@@ -22,7 +22,9 @@ Rows, each for Selective-RAFT and Selective-IGEV, random weights and random imag
   backward, gradient clipping at 1.0, AdamW (the port: its jitted ``train_step``, in the
   default configuration), median of --repeats steps after one untimed step;
 * ``full``: full-resolution Middlebury, --full-size (1984x2880), 4 iterations, IGEV max_disp 768, one
-  timed forward after the port's compilation.
+  timed forward after the port's compilation; for Selective-RAFT also the port with
+  RAFT-Stereo's "alt" correlation (``corr_implementation="alt"``: correlations at the
+  looked-up taps, no stored volume) beside the official default.
 
 Every measurement runs in its own process, one after the other (``torch.set_num_threads``
 and XLA both get the machine's cores), so that its peak resident memory (getrusage) is
@@ -165,7 +167,7 @@ def run_official(name: str, row: str, checkout: Path, height: int, width: int, i
 # ---- the port ----------------------------------------------------------------------------
 
 
-def run_port(name: str, row: str, height: int, width: int, iters: int, repeats: int) -> dict:
+def run_port(name: str, row: str, height: int, width: int, iters: int, repeats: int, corr: str | None = None) -> dict:
     from selective_jax.inference import prefer_memory_scheduler
 
     prefer_memory_scheduler()  # as the command-line tools do, before JAX starts its backend
@@ -179,6 +181,8 @@ def run_port(name: str, row: str, height: int, width: int, iters: int, repeats: 
     overrides = {"dtype": "bfloat16"} if row == "bf16" else {}
     if row == "full" and name == "selective_igev":
         overrides["max_disp"] = FULL_MAX_DISP
+    if corr:
+        overrides["corr_implementation"] = corr
     config = spec.config(**overrides)
     variables = spec.init(config)
     left, right = random_pair(height, width)
@@ -220,10 +224,11 @@ def row_shape(row: str, args) -> tuple[int, int, int]:
     return (*args.size, args.iters)
 
 
-def measure(side: str, name: str, row: str, args) -> dict:
+def measure(side: str, name: str, row: str, args, corr: str | None = None) -> dict:
     command = [sys.executable, __file__, "--child", side, name, row, "--official", str(args.official),
                "--size", *map(str, args.size), "--iters", str(args.iters), "--repeats", str(args.repeats),
-               "--train-size", *map(str, args.train_size), "--full-size", *map(str, args.full_size)]
+               "--train-size", *map(str, args.train_size), "--full-size", *map(str, args.full_size),
+               *(["--corr", corr] if corr else [])]
     try:
         result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=args.timeout)
     except subprocess.TimeoutExpired:
@@ -270,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=1800.0,
                         help="seconds one measurement may take; a slower one is reported as a lower bound")
     parser.add_argument("--child", nargs=3, metavar=("SIDE", "MODEL", "ROW"), help=argparse.SUPPRESS)
+    parser.add_argument("--corr", help=argparse.SUPPRESS)  # the port's corr_implementation in a child
     args = parser.parse_args(argv)
     if args.child:
         side, name, row = args.child
@@ -277,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         if side == "official":
             figures = run_official(name, row, args.official, height, width, iters, args.repeats)
         else:
-            figures = run_port(name, row, height, width, iters, args.repeats)
+            figures = run_port(name, row, height, width, iters, args.repeats, args.corr)
         print(json.dumps(figures))
         return 0
     for name in args.models:
@@ -293,16 +299,18 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.models:
             height, width, iters = row_shape(row, args)
             official = measure("official", name, row, args)
-            port = measure("port", name, row, args)
-            cells = [measurement_cell(figures) for figures in (official, port)]
-            ratios = f"{time_ratio(official, port):>11} {memory_ratio(official, port):>12}"
-            print(f"{row:<8} {name:<15} {f'{height}x{width}, {iters}':<14} {cells[0]} {cells[1]} "
-                  f"{ratios} {port.get('compile_s', float('nan')):14.1f}", flush=True)
-            for side, figures in (("official", official), ("port", port)):
-                if "error" in figures:
-                    print(f"    {side}: {figures['error']}")
-                if "timeout" in figures:
-                    print(f"    {side}: stopped after {figures['timeout']:.0f} s (--timeout)")
+            variants = [(row, None)] + ([("full-alt", "alt")] if row == "full" and name == "selective_raft" else [])
+            for label, corr in variants:
+                port = measure("port", name, row, args, corr)
+                cells = [measurement_cell(figures) for figures in (official, port)]
+                ratios = f"{time_ratio(official, port):>11} {memory_ratio(official, port):>12}"
+                print(f"{label:<8} {name:<15} {f'{height}x{width}, {iters}':<14} {cells[0]} {cells[1]} "
+                      f"{ratios} {port.get('compile_s', float('nan')):14.1f}", flush=True)
+                for side, figures in (("official", official), ("port", port)):
+                    if "error" in figures:
+                        print(f"    {side}: {figures['error']}")
+                    if "timeout" in figures:
+                        print(f"    {side}: stopped after {figures['timeout']:.0f} s (--timeout)")
     return 0
 
 

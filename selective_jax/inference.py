@@ -17,6 +17,7 @@ not depend on the total). A single count uses the test-mode forward, as the offi
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import math
 import os
@@ -166,6 +167,18 @@ def _load_workdir(path: Path, model: str | None, run_config: Any) -> tuple[Model
 # ---------------------------------------------------------------------------- forward
 
 
+def release_freed_host_memory() -> None:
+    """Return the C heap's free memory to the operating system (glibc's ``malloc_trim``;
+    nothing elsewhere). XLA:CPU's compiler frees 0.2-0.3 GiB it keeps in the heap, beside
+    which a full-resolution forward's buffers are allocated anew: trimmed, the run's peak
+    resident memory is that much lower."""
+    try:
+        trim = ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return
+    trim(0)
+
+
 @dataclasses.dataclass(frozen=True)
 class ForwardResult:
     """``disparity`` (len(iters), B, H, W) float32, positive; ``attention``: one (B, h, w)
@@ -250,6 +263,7 @@ class Forward:
         start = time.perf_counter()
         self._compiled[self._key(shape, dtype)] = jax.jit(self._apply).lower(variables, image, image).compile()
         self.compile_seconds["x".join(map(str, shape[1:3]))] = time.perf_counter() - start
+        release_freed_host_memory()
 
     def __call__(self, variables, left: np.ndarray, right: np.ndarray) -> ForwardResult:
         if left.ndim != 4 or left.shape[-1] != 3 or left.shape != right.shape:

@@ -15,23 +15,24 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.parts.layers import Dtype, conv, frozen_batch_norm, group_norm, instance_norm
+from selective_jax.parts.layers import Dtype, conv, frozen_batch_norm, group_norm, instance_norm, map_rows
 
 # Group norm as the official: groups of 8 channels in residual blocks, 8 groups in the stem.
 CHANNELS_PER_GROUP = 8
 STEM_GROUPS = 8
 
 
-def _normalize(module: nn.Module, norm: str, name: str, x: jax.Array, groups: int) -> jax.Array:
+def _normalize(module: nn.Module, norm: str, name: str, x: jax.Array, groups: int, relu: bool = False) -> jax.Array:
+    """The block's norm, then a ReLU if ``relu`` (in the norm's pass where it has one)."""
     if norm == "instance":
-        return instance_norm(x)
+        return instance_norm(x, relu=relu)
     if norm == "batch":
-        return frozen_batch_norm(dtype=module.dtype, name=name)(x)
+        return frozen_batch_norm(dtype=module.dtype, name=name)(x, relu=relu)
     if norm == "group":
-        return group_norm(groups, dtype=module.dtype, name=name)(x)
-    if norm == "none":
-        return x
-    raise ValueError(f"unknown norm {norm!r}")
+        x = group_norm(groups, dtype=module.dtype, name=name)(x)
+    elif norm != "none":
+        raise ValueError(f"unknown norm {norm!r}")
+    return nn.relu(x) if relu else x
 
 
 class ResidualBlock(nn.Module):
@@ -47,13 +48,13 @@ class ResidualBlock(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         groups = self.features // CHANNELS_PER_GROUP
         y = conv(self.features, kernel_size=3, stride=self.stride, padding=1, dtype=self.dtype, name="conv1")(x)
-        y = nn.relu(_normalize(self, self.norm, "norm1", y, groups))
+        y = _normalize(self, self.norm, "norm1", y, groups, relu=True)
         y = conv(self.features, kernel_size=3, padding=1, dtype=self.dtype, name="conv2")(y)
-        y = nn.relu(_normalize(self, self.norm, "norm2", y, groups))
+        y = _normalize(self, self.norm, "norm2", y, groups, relu=True)
         if self.stride != 1 or x.shape[-1] != self.features:
             x = conv(self.features, kernel_size=1, stride=self.stride, padding=0, dtype=self.dtype, name="downsample_0")(x)
             x = _normalize(self, self.norm, "norm3", x, groups)
-        return nn.relu(x + y)
+        return map_rows(lambda y, x: nn.relu(x + y), y, x)
 
 
 class _ResidualTrunk(nn.Module):
@@ -71,7 +72,7 @@ class _ResidualTrunk(nn.Module):
         ds = self.n_downsample
         w1, w2, w3 = self.widths
         x = conv(w1, kernel_size=7, stride=1 + (ds > 2), padding=3, dtype=self.dtype, name="conv1")(x)
-        x = nn.relu(_normalize(self, self.norm, "norm1", x, STEM_GROUPS))
+        x = _normalize(self, self.norm, "norm1", x, STEM_GROUPS, relu=True)
         x = self.stage(x, "layer1", w1, 1)
         x = self.stage(x, "layer2", w2, 1 + (ds > 1))
         return self.stage(x, "layer3", w3, 1 + (ds > 0))

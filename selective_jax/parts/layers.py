@@ -28,6 +28,8 @@ CONV3D_BLOCK_BYTES = 256 * 2**20  # the planes of output (per batch item) a "con
 KERNEL_GRADIENTS = ("auto", "xla", "taps")
 PATCH_MAX_COLUMNS = 1024  # kernel taps x input channels up to which "taps" takes its patches form
 PATCH_BLOCK_BYTES = 4 * 2**20  # the input patches one step of that form builds
+IN_PLACE_MIN_BYTES = 128 * 2**20  # the maps from which same-shape convs, map_rows and norms go by blocks of rows
+IN_PLACE_BLOCK_BYTES = 32 * 2**20  # the rows of such a map one step takes
 _PREFER_TAPS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=False)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 
@@ -60,6 +62,8 @@ def conv(
         if groups != 1 or dilation != 1:
             raise ValueError(f"3D convolutions take groups=1 and dilation=1, got {groups} and {dilation}")
         return Conv3d(features, kernel, _per_axis(stride, ndim), pad, use_bias, dtype, conv3d_lowering, name=name)
+    if groups == 1:
+        return Conv2d(features, kernel, _per_axis(stride, ndim), pad, _per_axis(dilation, ndim), use_bias, dtype, name=name)
     return nn.Conv(
         features,
         kernel,
@@ -70,9 +74,35 @@ def conv(
         kernel_dilation=_per_axis(dilation, ndim),
         dtype=dtype,
         param_dtype=jnp.float32,
-        conv_general_dilated=conv_general_dilated,
         name=name,
     )
+
+
+class Conv2d(nn.Module):
+    """``nn.Conv2d`` (groups 1) with the parameters of Flax's ``nn.Conv`` (``kernel``
+    (kh, kw, in, out), lecun-normal; ``bias``, zeros), computed by :func:`conv2d`, which
+    adds the bias itself: inside its loop where it runs in place."""
+
+    features: int
+    kernel_size: tuple[int, int]
+    strides: tuple[int, int]
+    padding: tuple[int, int]
+    dilation: tuple[int, int] = (1, 1)
+    use_bias: bool = True
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if x.ndim != 4:
+            raise ValueError(f"Conv2d takes (batch, height, width, channels), got shape {x.shape}")
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, x.shape[-1], self.features), jnp.float32
+        )
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32) if self.use_bias else None
+        return conv2d(
+            x.astype(self.dtype), kernel.astype(self.dtype), self.strides, [(p, p) for p in self.padding],
+            self.dilation, bias=None if bias is None else bias.astype(self.dtype),
+        )
 
 
 @contextlib.contextmanager
@@ -112,24 +142,128 @@ def conv2d(
     padding: Sequence[tuple[int, int]] = ((0, 0), (0, 0)),
     dilation: Sequence[int] = (1, 1),
     kernel_gradient: str = "auto",
+    bias: jax.Array | None = None,
 ) -> jax.Array:
     """A 2D convolution, NHWC with an HWIO kernel (groups 1): ``lax.conv_general_dilated``
     forward and input gradient; ``kernel_gradient`` "taps"
     (:func:`resolve_kernel_gradient`) computes the kernel gradient as, for each tap
     (i, j), the product of the output gradient and the input window that tap meets,
     summed over batch and space: the same products summed in another order, accumulated
-    in at least float32."""
+    in at least float32. ``bias`` (out,), if given, is added to the output. A large
+    same-shape conv runs in place (:func:`_conv2d_in_place`)."""
     strides, dilation = tuple(strides), tuple(dilation)
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
-    if resolve_kernel_gradient(kernel_gradient) == "taps":
-        return _conv2d_tap_gradient(x, kernel, strides, padding, dilation)
-    return _lax_conv2d(x, kernel, strides, padding, dilation)
+    kernel_gradient = resolve_kernel_gradient(kernel_gradient)
+    whole = functools.partial(
+        _conv2d_whole, strides=strides, padding=padding, dilation=dilation, kernel_gradient=kernel_gradient
+    )
+    rows = _in_place_conv_rows(x, kernel, strides, padding, dilation)
+    if rows is None:
+        return whole(x, kernel, bias)
+    return _gradient_of(whole, functools.partial(_conv2d_in_place, padding=padding, rows=rows))(x, kernel, bias)
 
 
 def _lax_conv2d(x, kernel, strides, padding, dilation):
     return jax.lax.conv_general_dilated(
         x, kernel, strides, padding, rhs_dilation=dilation, dimension_numbers=_NHWC_HWIO
     )
+
+
+def _conv2d_whole(x, kernel, bias, strides, padding, dilation, kernel_gradient):
+    if kernel_gradient == "taps":
+        y = _conv2d_tap_gradient(x, kernel, strides, padding, dilation)
+    else:
+        y = _lax_conv2d(x, kernel, strides, padding, dilation)
+    # In place on a large output: XLA:CPU writes an elementwise result to a new buffer.
+    return y if bias is None else map_rows(jnp.add, y, bias.reshape(1, 1, 1, -1))
+
+
+def _gradient_of(whole, blocked):
+    """``blocked`` (a loop over blocks of rows computing what ``whole`` does, in less
+    memory) with ``whole``'s gradient: a loop's reverse pass would keep every step's
+    carry, here a whole map."""
+    function = jax.custom_vjp(blocked)
+    function.defvjp(lambda *args: (blocked(*args), args), lambda args, grad: jax.vjp(whole, *args)[1](grad))
+    return function
+
+
+def _rows_per_block(x: jax.Array, least: int = 1) -> int | None:
+    """Where ``x`` takes at least ``IN_PLACE_MIN_BYTES`` and its sizes are concrete (not
+    jax.export's symbolic ones): the most rows (axis 1), a divisor of their number and at
+    least ``least``, taking at most ``IN_PLACE_BLOCK_BYTES``; else None."""
+    if not all(isinstance(size, int) for size in x.shape) or x.nbytes < IN_PLACE_MIN_BYTES:
+        return None
+    rows, row_bytes = x.shape[1], x.nbytes // x.shape[1]
+    fits = [r for r in range(least, rows + 1) if rows % r == 0 and r * row_bytes <= IN_PLACE_BLOCK_BYTES]
+    return max(fits) if fits else None
+
+
+def map_rows(function, first: jax.Array, *others: jax.Array) -> jax.Array:
+    """``function(first, *others)``, an elementwise function that returns ``first``'s shape
+    and dtype, of ``others`` of ``first``'s shape or broadcast against it with one row.
+    Where ``first`` is large (:func:`_rows_per_block`), a loop over blocks of rows writes
+    each block's result over ``first``'s: the result is computed once, in ``first``'s buffer
+    where ``first`` is not used again, while XLA would recompute a cheap elementwise result
+    inside each consumer it fuses into, keeping that result's inputs (whole maps) alive."""
+    rows = _rows_per_block(first)
+    if rows is None:
+        return function(first, *others)
+
+    def blocked(first, *others):
+        def block(index, out):
+            top = index * rows
+            inputs = [
+                jax.lax.dynamic_slice_in_dim(a, top, rows, axis=1) if a.shape[1] == first.shape[1] else a
+                for a in (out, *others)
+            ]
+            return jax.lax.dynamic_update_slice_in_dim(out, function(*inputs).astype(first.dtype), top, axis=1)
+
+        return jax.lax.fori_loop(0, first.shape[1] // rows, block, first)
+
+    return _gradient_of(function, blocked)(first, *others)
+
+
+def _in_place_conv_rows(x, kernel, strides, padding, dilation) -> int | None:
+    """The output rows per step where :func:`_conv2d_in_place` applies: a stride-1,
+    undilated conv whose output has the input's shape (odd kernel height, symmetric row
+    padding) and a large input (:func:`_rows_per_block`, at least the row padding); else None."""
+    kh, kw, in_channels, out_channels = kernel.shape
+    same_shape = (
+        strides == (1, 1) and dilation == (1, 1) and in_channels == out_channels
+        and padding[0] == ((kh - 1) // 2,) * 2 and sum(padding[1]) == kw - 1
+    )
+    return _rows_per_block(x, max(padding[0][0], 1)) if same_shape else None
+
+
+def _conv2d_in_place(x, kernel, bias, padding, rows):
+    """A same-shape stride-1 conv (:func:`_in_place_conv_rows`) computed by a loop over
+    blocks of ``rows`` output rows, each written over the input rows it replaces: the
+    input's buffer becomes the output's where the input is not used again (XLA updates a
+    loop's carry in place), so a full-resolution 64-channel map (1.4 GiB at 1984x2880)
+    is not alive twice. A block reads the input rows it covers, the ``padding`` rows
+    below (not yet overwritten) and the ones above, kept from the block before. The
+    products per output pixel are the whole conv's."""
+    batch, height, width, channels = x.shape
+    halo = padding[0][0]
+    blocks = height // rows
+
+    def block(index, carry):
+        out, previous = carry
+        top = index * rows
+        above = previous[:, rows:rows + halo]
+        inputs = jax.lax.dynamic_slice_in_dim(out, top, rows, axis=1)
+        below = jax.lax.dynamic_slice_in_dim(out, jnp.minimum(top + rows, height - halo), halo, axis=1)
+        below = jnp.where(index < blocks - 1, below, jnp.zeros_like(below))
+        window = jnp.concatenate([above, inputs, below], axis=1)
+        rows_out = _lax_conv2d(window, kernel, (1, 1), ((0, 0), padding[1]), (1, 1))
+        rows_out = rows_out if bias is None else rows_out + bias
+        # The window is carried, and the next block's rows above cut from it: cut from
+        # the input, they would be read after the update, which XLA keeps apart by
+        # copying the whole carry.
+        return jax.lax.dynamic_update_slice_in_dim(out, rows_out.astype(x.dtype), top, axis=1), window
+
+    first = jnp.zeros((batch, rows + 2 * halo, width, channels), x.dtype)
+    return jax.lax.fori_loop(0, blocks, block, (x, first))[0]
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
@@ -228,27 +362,6 @@ def _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dil
 
 
 _conv2d_tap_gradient.defvjp(_conv2d_tap_gradient_fwd, _conv2d_tap_gradient_bwd)
-
-
-def conv_general_dilated(
-    lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None, dimension_numbers=None,
-    feature_group_count=1, precision=None,
-):
-    """``lax.conv_general_dilated``'s signature (``nn.Conv``'s ``conv_general_dilated``):
-    :func:`conv2d` for the 2D NHWC, groups-1, undilated-input, explicitly padded
-    convolutions this package builds, ``lax.conv_general_dilated`` for anything else."""
-    plain = (
-        lhs.ndim == 4 and feature_group_count == 1 and precision is None and not isinstance(padding, str)
-        and (lhs_dilation is None or tuple(lhs_dilation) == (1, 1))
-        and jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers)
-        == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC_HWIO)
-    )
-    if plain:
-        return conv2d(lhs, rhs, window_strides, padding, rhs_dilation or (1, 1))
-    return jax.lax.conv_general_dilated(
-        lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
-        dimension_numbers=dimension_numbers, feature_group_count=feature_group_count, precision=precision,
-    )
 
 
 def resolve_conv3d_lowering(lowering: str) -> str:
@@ -369,30 +482,80 @@ def _per_axis(value: int | Sequence[int], ndim: int) -> tuple[int, ...]:
     return value
 
 
-def instance_norm(x: jax.Array, eps: float = NORM_EPS) -> jax.Array:
-    """``nn.InstanceNorm2d/3d`` (affine=False): per sample and channel over space.
+def instance_norm(x: jax.Array, eps: float = NORM_EPS, relu: bool = False) -> jax.Array:
+    """``nn.InstanceNorm2d/3d`` (affine=False): per sample and channel over space, then
+    a ReLU if ``relu`` (in the same pass over a large map, :func:`map_rows`).
 
     Statistics are computed in at least float32 whatever the compute dtype.
     """
     axes = tuple(range(1, x.ndim - 1))
-    x32 = x.astype(jnp.promote_types(x.dtype, jnp.float32))
-    mean = jnp.mean(x32, axis=axes, keepdims=True)
-    var = jnp.mean(jnp.square(x32 - mean), axis=axes, keepdims=True)
-    return ((x32 - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype)
+    real = jnp.promote_types(x.dtype, jnp.float32)
+
+    def moments(x):
+        x32 = x.astype(real)
+        mean = jnp.mean(x32, axis=axes, keepdims=True)
+        return mean, jnp.mean(jnp.square(x32 - mean), axis=axes, keepdims=True)
+
+    def normalize(x, mean, var):
+        y = ((x.astype(real) - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype)
+        return nn.relu(y) if relu else y
+
+    rows = _rows_per_block(x)
+    if rows is None:
+        return normalize(x, *moments(x))
+    return map_rows(normalize, x, *_gradient_of(moments, functools.partial(_moments_by_rows, rows=rows))(x))
 
 
-def frozen_batch_norm(*, dtype: Dtype = jnp.float32, name: str | None = None) -> nn.BatchNorm:
+def _moments_by_rows(x: jax.Array, rows: int) -> tuple[jax.Array, jax.Array]:
+    """:func:`instance_norm`'s mean and variance of a large ``x``, each a loop of sums
+    over blocks of ``rows``: XLA:CPU's reductions take their input whole, so the
+    variance's ``x - mean`` would be a second map the size of ``x``."""
+    axes = tuple(range(1, x.ndim - 1))
+    real = jnp.promote_types(x.dtype, jnp.float32)
+    count = x.size // (x.shape[0] * x.shape[-1])
+
+    def total(term):
+        def add_block(index, acc):
+            block = jax.lax.dynamic_slice_in_dim(x, index * rows, rows, axis=1).astype(real)
+            return acc + jnp.sum(term(block), axis=axes, keepdims=True)
+
+        zeros = jnp.zeros((x.shape[0],) + (1,) * len(axes) + (x.shape[-1],), real)
+        return jax.lax.fori_loop(0, x.shape[1] // rows, add_block, zeros)
+
+    mean = total(lambda block: block) / count
+    return mean, total(lambda block: jnp.square(block - mean)) / count
+
+
+def frozen_batch_norm(*, dtype: Dtype = jnp.float32, name: str | None = None) -> FrozenBatchNorm:
     """``nn.BatchNorm2d`` in eval mode. The official training calls ``freeze_bn()``,
     so 2D batch norm always normalises with its running statistics, while its affine
     parameters are still trained."""
-    return nn.BatchNorm(
-        use_running_average=True,
-        momentum=0.9,
-        epsilon=NORM_EPS,
-        dtype=dtype,
-        param_dtype=jnp.float32,
-        name=name,
-    )
+    return FrozenBatchNorm(dtype=dtype, name=name)
+
+
+class FrozenBatchNorm(nn.Module):
+    """Flax's ``nn.BatchNorm(use_running_average=True)``, its variables (``params``
+    ``scale``, ``bias``; ``batch_stats`` ``mean``, ``var``) and its arithmetic, then a
+    ReLU if ``relu``; over a large map in one pass (:func:`map_rows`)."""
+
+    epsilon: float = NORM_EPS
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, relu: bool = False) -> jax.Array:
+        features = (x.shape[-1],)
+        mean = self.variable("batch_stats", "mean", lambda shape: jnp.zeros(shape, jnp.float32), features).value
+        var = self.variable("batch_stats", "var", lambda shape: jnp.ones(shape, jnp.float32), features).value
+        scale = self.param("scale", nn.initializers.ones, features, jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, features, jnp.float32)
+        multiplier = jax.lax.rsqrt(var + self.epsilon) * scale
+
+        def normalize(x, mean, multiplier, bias):
+            y = ((x - mean) * multiplier + bias).astype(self.dtype)
+            return nn.relu(y) if relu else y
+
+        per_channel = (1,) * (x.ndim - 1) + features
+        return map_rows(normalize, x, *(a.reshape(per_channel) for a in (mean, multiplier, bias)))
 
 
 def group_norm(groups: int, *, dtype: Dtype = jnp.float32, name: str | None = None) -> nn.GroupNorm:

@@ -1,0 +1,195 @@
+"""Large maps go by blocks of rows (``parts.layers``: maps of at least
+``IN_PLACE_MIN_BYTES``, in steps of ``IN_PLACE_BLOCK_BYTES``): same-shape convolutions in
+place, elementwise passes (``map_rows``), instance norm's statistics. The same outputs
+and gradients as the whole-map computation, in less memory; here every map goes by rows,
+a few rows per step."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from selective_jax.parts import layers
+from selective_jax.parts.encoders import ContextEncoder, FeatureEncoder
+
+
+def by_rows(monkeypatch, rows_bytes: int) -> None:
+    monkeypatch.setattr(layers, "IN_PLACE_MIN_BYTES", 1)
+    monkeypatch.setattr(layers, "IN_PLACE_BLOCK_BYTES", rows_bytes)
+
+
+def has_loop(function, *args) -> bool:
+    jaxpr = str(jax.make_jaxpr(function)(*args))
+    return "scan[" in jaxpr or "while[" in jaxpr
+
+
+@pytest.mark.parametrize("use_bias", [True, False])
+@pytest.mark.parametrize(
+    "kernel, padding",
+    [
+        ((3, 3), ((1, 1), (1, 1))),
+        ((7, 7), ((3, 3), (3, 3))),
+        ((1, 1), ((0, 0), (0, 0))),
+        ((3, 1), ((1, 1), (0, 0))),
+        ((1, 3), ((0, 0), (0, 2))),  # one-sided column padding keeps the width too
+    ],
+)
+def test_same_shape_conv_in_place_is_the_whole_conv(monkeypatch, kernel, padding, use_bias):
+    """3 rows per step of a 12-row map: the first and last steps read zeros beyond the
+    edge, the others the rows kept from the step before; the gradients are the whole
+    conv's."""
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((2, 12, 10, 6)), jnp.float32)
+    weight = jnp.asarray(rng.standard_normal((*kernel, 6, 6)), jnp.float32)
+    bias = jnp.asarray(rng.standard_normal(6), jnp.float32) if use_bias else None
+    out_grad = jnp.asarray(rng.standard_normal(x.shape), jnp.float32)
+
+    def run(x, weight, bias):
+        y, vjp = jax.vjp(lambda x, w, b: layers.conv2d(x, w, (1, 1), padding, bias=b), x, weight, bias)
+        return y, vjp(out_grad)
+
+    # A fresh function per jit: JAX reuses a function's trace, made before the patch.
+    want, want_grads = jax.jit(lambda *a: run(*a))(x, weight, bias)
+    by_rows(monkeypatch, 3 * x.nbytes // 12)
+    assert has_loop(lambda x, w: layers.conv2d(x, w, (1, 1), padding), x, weight)
+    got, got_grads = jax.jit(lambda *a: run(*a))(x, weight, bias)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-5)
+    for got_grad, want_grad in zip(jax.tree_util.tree_leaves(got_grads), jax.tree_util.tree_leaves(want_grads)):
+        np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-6, atol=1e-5)
+
+
+def test_map_rows_broadcasts_a_one_row_operand(monkeypatch):
+    rng = np.random.default_rng(1)
+    x, y = (jnp.asarray(rng.standard_normal((2, 8, 5, 3)), jnp.float32) for _ in range(2))
+    scale = jnp.asarray(rng.standard_normal((2, 1, 1, 3)), jnp.float32)
+
+    def function(x, y, scale):
+        return nn.relu(x * scale + y)
+
+    by_rows(monkeypatch, 2 * x.nbytes // 8)
+    assert has_loop(lambda *a: layers.map_rows(function, *a), x, y, scale)
+    got = jax.jit(lambda *a: layers.map_rows(function, *a))(x, y, scale)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(jax.jit(function)(x, y, scale)), rtol=1e-6, atol=1e-6)
+    grads = jax.grad(lambda *a: jnp.sum(layers.map_rows(function, *a) ** 2), argnums=(0, 1, 2))(x, y, scale)
+    want = jax.grad(lambda *a: jnp.sum(function(*a) ** 2), argnums=(0, 1, 2))(x, y, scale)
+    for got_grad, want_grad in zip(grads, want):
+        np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("shape", [(2, 12, 7, 5), (1, 6, 4, 5, 3)])  # 2D, and 3D (blocks of depth planes)
+@pytest.mark.parametrize("relu", [False, True])
+def test_instance_norm_by_rows_is_the_whole_maps(monkeypatch, shape, relu):
+    """Its statistics summed by blocks of rows: the whole map's to float32 rounding."""
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(3 + 2 * rng.standard_normal(shape), jnp.float32)
+    want = layers.instance_norm(x, relu=relu)
+    want_grad = jax.grad(lambda x: jnp.sum(layers.instance_norm(x, relu=relu) * x))(x)
+    by_rows(monkeypatch, 2 * x.nbytes // shape[1])
+    assert has_loop(lambda x: layers.instance_norm(x, relu=relu), x)
+    got = jax.jit(lambda x: layers.instance_norm(x, relu=relu))(x)
+    got_grad = jax.grad(lambda x: jnp.sum(layers.instance_norm(x, relu=relu) * x))(x)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-5, atol=1e-5)
+    assert relu == bool(np.all(np.asarray(got) >= 0))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_conv_and_frozen_batch_norm_are_flaxs_own(dtype):
+    """``layers.Conv2d`` and ``layers.FrozenBatchNorm`` (which go by rows on large maps)
+    have ``nn.Conv``'s and ``nn.BatchNorm``'s variables and initial values, and compute
+    their outputs bit for bit."""
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.standard_normal((2, 5, 7, 6)), jnp.float32).astype(dtype)
+    flax_conv = nn.Conv(4, (3, 3), strides=(2, 1), padding=[(1, 1), (1, 1)], kernel_dilation=(1, 2),
+                        dtype=dtype, param_dtype=jnp.float32)
+    ours = layers.conv(4, kernel_size=3, stride=(2, 1), padding=1, dilation=(1, 2), dtype=dtype)
+    variables = flax_conv.init(jax.random.PRNGKey(1), x)
+    assert jax.tree_util.tree_all(jax.tree_util.tree_map(
+        lambda a, b: bool(jnp.array_equal(a, b)), ours.init(jax.random.PRNGKey(1), x), variables))
+    np.testing.assert_array_equal(np.asarray(ours.apply(variables, x)), np.asarray(flax_conv.apply(variables, x)))
+
+    flax_norm = nn.BatchNorm(use_running_average=True, epsilon=layers.NORM_EPS, dtype=dtype, param_dtype=jnp.float32)
+    variables = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(rng.uniform(0.5, 2.0, a.shape), jnp.float32), flax_norm.init(jax.random.PRNGKey(0), x))
+    norm = layers.frozen_batch_norm(dtype=dtype)
+    assert jax.tree_util.tree_structure(norm.init(jax.random.PRNGKey(0), x)) == jax.tree_util.tree_structure(variables)
+    want = flax_norm.apply(variables, x)
+    np.testing.assert_array_equal(np.asarray(norm.apply(variables, x)), np.asarray(want))
+    np.testing.assert_array_equal(np.asarray(norm.apply(variables, x, relu=True)), np.asarray(nn.relu(want)))
+
+
+def test_frozen_batch_norm_by_rows_trains_its_affine_parameters(monkeypatch):
+    """By rows, the gradients of the output with respect to ``scale`` and ``bias`` (the
+    official training trains them) and to the input are the whole map's."""
+    rng = np.random.default_rng(6)
+    x = jnp.asarray(rng.standard_normal((2, 8, 5, 4)), jnp.float32)
+    norm = layers.frozen_batch_norm()
+    variables = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(rng.uniform(0.5, 2.0, a.shape), jnp.float32), norm.init(jax.random.PRNGKey(0), x))
+
+    def gradients():
+        def loss(params, x):
+            return jnp.sum(norm.apply({**variables, "params": params}, x, relu=True) * x)
+        return jax.grad(loss, argnums=(0, 1))(variables["params"], x)
+
+    want = gradients()
+    by_rows(monkeypatch, 2 * x.nbytes // 8)
+    assert has_loop(lambda x: norm.apply(variables, x), x)
+    for got_grad, want_grad in zip(jax.tree_util.tree_leaves(gradients()), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("encoder", ["fnet", "cnet"])
+def test_encoders_by_rows_give_their_outputs(monkeypatch, encoder):
+    """Instance norm (the feature network) and frozen batch norm (the context network),
+    8 rows per step: the whole maps' outputs to float32 rounding."""
+    dims = (32, 32, 32)
+    module = FeatureEncoder(output_dim=32) if encoder == "fnet" else ContextEncoder(output_dims=(dims, dims))
+    image = jnp.asarray(np.random.default_rng(4).uniform(-1, 1, (1, 64, 96, 3)), jnp.float32)
+    variables = module.init(jax.random.PRNGKey(0), image)
+    if encoder == "cnet":  # running statistics that are not the identity
+        stats = np.random.default_rng(5)
+        variables = {**variables, "batch_stats": jax.tree_util.tree_map_with_path(
+            lambda path, a: jnp.asarray(stats.uniform(0.5, 1.5, a.shape) if path[-1].key == "var"
+                                        else 0.1 * stats.standard_normal(a.shape), jnp.float32),
+            variables["batch_stats"])}
+    want = jax.tree_util.tree_leaves(jax.jit(lambda v, x: module.apply(v, x))(variables, image))
+    by_rows(monkeypatch, 8 * 96 * 64 * 4)
+    assert has_loop(lambda v, x: module.apply(v, x), variables, image)
+    got = jax.tree_util.tree_leaves(jax.jit(lambda v, x: module.apply(v, x))(variables, image))
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-5, atol=1e-5 * float(jnp.abs(w).max()))
+
+
+def test_encoders_by_rows_keep_two_full_resolution_maps():
+    """XLA's memory plan (its memory-minimising scheduler, as the command-line tools ask)
+    of both encoders by rows at 128x192: at most 2.25 times a full-resolution 64-channel
+    map, the input kept for the residual sum and the one each conv overwrites in place
+    (whole maps: 4). In a fresh process, where XLA_FLAGS are read."""
+    script = textwrap.dedent("""
+        import json
+        from selective_jax.inference import prefer_memory_scheduler
+        prefer_memory_scheduler()
+        import jax, jax.numpy as jnp
+        from selective_jax.parts import layers
+        from selective_jax.parts.encoders import ContextEncoder, FeatureEncoder
+        layers.IN_PLACE_MIN_BYTES, layers.IN_PLACE_BLOCK_BYTES = 1, 8 * 192 * 64 * 4
+        image = jax.ShapeDtypeStruct((1, 128, 192, 3), jnp.float32)
+        plans = {}
+        for name, module in (("fnet", FeatureEncoder()), ("cnet", ContextEncoder(output_dims=((128,) * 3,) * 2))):
+            variables = jax.eval_shape(lambda: module.init(jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))))
+            compiled = jax.jit(module.apply).lower(variables, image).compile()
+            plans[name] = compiled.memory_analysis().temp_size_in_bytes / (128 * 192 * 64 * 4)
+        print(json.dumps(plans))
+    """)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    plans = json.loads(result.stdout.strip().splitlines()[-1])
+    assert max(plans.values()) <= 2.25, plans
