@@ -180,10 +180,11 @@ def _conv2d_whole(x, kernel, bias, strides, padding, dilation, kernel_gradient):
 
 def _gradient_of(whole, blocked):
     """``blocked`` (a loop over blocks of rows computing what ``whole`` does, in less
-    memory) with ``whole``'s gradient: a loop's reverse pass would keep every step's
-    carry, here a whole map."""
+    memory) where nothing differentiates it, else ``whole``, forward and backward: a
+    differentiated ``whole`` keeps its inputs for the backward pass anyway, so the loop
+    would save nothing, and a loop's own reverse pass would keep every step's carry."""
     function = jax.custom_vjp(blocked)
-    function.defvjp(lambda *args: (blocked(*args), args), lambda args, grad: jax.vjp(whole, *args)[1](grad))
+    function.defvjp(lambda *args: jax.vjp(whole, *args), lambda vjp, grad: vjp(grad))
     return function
 
 
