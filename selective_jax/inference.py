@@ -43,8 +43,8 @@ MEMORY_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 def prefer_memory_scheduler() -> None:
     """Ask XLA:CPU for its memory-minimising scheduler instead of the default
     concurrency-optimised one, unless ``XLA_FLAGS`` already chooses. XLA's plan of a
-    full-resolution Middlebury forward (1984x2880, 4 iterations) drops from 12.5 to 6.9
-    GiB (Selective-RAFT) and from 9.3 to 8.0 GiB (Selective-IGEV, max_disp 768); at
+    full-resolution Middlebury forward (1984x2880, 4 iterations) drops from 9.97 to 4.32
+    GiB (Selective-RAFT) and from 15.4 to 8.2 GiB (Selective-IGEV, max_disp 768); at
     384x512 both schedules plan the same memory (Selective-IGEV: identical outputs).
 
     XLA reads ``XLA_FLAGS`` once, when JAX starts its backend, and ignores this option

@@ -193,3 +193,27 @@ def test_encoders_by_rows_keep_two_full_resolution_maps():
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
     plans = json.loads(result.stdout.strip().splitlines()[-1])
     assert max(plans.values()) <= 2.25, plans
+
+
+@pytest.mark.parametrize("shape", [(2, 5, 7, 3), (1, 4, 5, 6, 3)])  # 2D, 3D
+def test_transposed_conv_in_place_is_its_stacked_phases(monkeypatch, shape):
+    """A large transposed conv writes its output phases into one buffer by a loop: the
+    phases' stacked and interleaved values, and their gradients."""
+    from selective_jax.parts.conv_blocks import ConvTranspose
+
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(rng.standard_normal(shape), jnp.float32)
+    module = ConvTranspose(4, ndim=len(shape) - 2)
+    variables = module.init(jax.random.PRNGKey(0), x)
+
+    def run():
+        y, vjp = jax.vjp(lambda v, x: module.apply(v, x), variables, x)
+        return jax.jit(lambda v, x: module.apply(v, x))(variables, x), vjp(jnp.ones_like(y))
+
+    want, want_grads = run()
+    monkeypatch.setattr(layers, "IN_PLACE_MIN_BYTES", 1)
+    assert "cond[" in str(jax.make_jaxpr(lambda v, x: module.apply(v, x))(variables, x))
+    got, got_grads = run()
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    for got_grad, want_grad in zip(jax.tree_util.tree_leaves(got_grads), jax.tree_util.tree_leaves(want_grads)):
+        np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-6, atol=1e-6)

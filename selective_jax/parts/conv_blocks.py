@@ -16,13 +16,25 @@ training and updates its running averages.
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.parts.layers import NORM_EPS, Dtype, conv, conv2d, conv3d, frozen_batch_norm, instance_norm, resize_nearest
+from selective_jax.parts.layers import (
+    NORM_EPS,
+    Dtype,
+    blocked_where_not_differentiated,
+    conv,
+    conv2d,
+    conv3d,
+    frozen_batch_norm,
+    instance_norm,
+    large_map_rows,
+    resize_nearest,
+)
 
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU()'s default negative slope
 BN_MOMENTUM = 0.1  # PyTorch's: running = (1 - momentum) * running + momentum * batch
@@ -83,22 +95,46 @@ class ConvTranspose(nn.Module):
             for n, m in zip(sizes, per_phase)
         ]
         x = jnp.pad(x, [(0, 0), *pads, (0, 0)])
-        outputs = []
-        for phase in itertools.product(range(s), repeat=nd):
+        phases = list(itertools.product(range(s), repeat=nd))
+
+        def phase_output(phase, x, kernel):
             window = tuple(
                 slice(pad_lo + offset[r], pad_lo + offset[r] + m + taps[r] - 1)
                 for r, m in zip(phase, per_phase)
             )
             sub_kernel = kernel[tuple(slice(first_tap[r], None, s) for r in phase)]
             if nd == 3:
-                outputs.append(conv3d(x[(slice(None), *window)], sub_kernel, (1,) * 3, (0,) * 3, self.conv3d_lowering))
-            else:
-                outputs.append(conv2d(x[(slice(None), *window)], sub_kernel))
-        # (s**nd, B, *m, C) -> (B, m0, s, m1, s, ..., C) -> (B, s*m0, s*m1, ..., C)
+                return conv3d(x[(slice(None), *window)], sub_kernel, (1,) * 3, (0,) * 3, self.conv3d_lowering)
+            return conv2d(x[(slice(None), *window)], sub_kernel)
+
         batch, channels = x.shape[0], self.features
-        y = jnp.stack(outputs).reshape((s,) * nd + (batch, *per_phase, channels))
-        order = [nd] + [a for d in range(nd) for a in (nd + 1 + d, d)] + [2 * nd + 1]
-        y = y.transpose(order).reshape(batch, *(m * s for m in per_phase), channels)
+        interleaved = (batch, *(a for m in per_phase for a in (m, s)), channels)  # (B, m0, s, m1, s, ..., C)
+
+        def stacked(x, kernel):
+            # (s**nd, B, *m, C) -> (B, m0, s, m1, s, ..., C)
+            y = jnp.stack([phase_output(phase, x, kernel) for phase in phases])
+            y = y.reshape((s,) * nd + (batch, *per_phase, channels))
+            return y.transpose([nd] + [a for d in range(nd) for a in (nd + 1 + d, d)] + [2 * nd + 1])
+
+        def in_place(x, kernel):
+            # Phase (r0, r1, ...) is the box [:, :, r0, :, r1, ..., :] of the interleaved
+            # output, written in place by a loop over the phases: stacked and transposed,
+            # the output would be in memory twice over (2 GiB each at full resolution).
+            starts = jnp.asarray([[a for r in phase for a in (0, r)] for phase in phases], jnp.int32)
+            branches = [functools.partial(phase_output, phase) for phase in phases]
+
+            def write(index, y):
+                box = jax.lax.switch(index, branches, x, kernel)
+                box = box.reshape(batch, *(a for m in per_phase for a in (m, 1)), channels)
+                return jax.lax.dynamic_update_slice(y, box, (0, *starts[index], 0))
+
+            return jax.lax.fori_loop(0, len(phases), write, jnp.zeros(interleaved, x.dtype))
+
+        if large_map_rows(jax.ShapeDtypeStruct(interleaved, x.dtype)) is None:
+            y = stacked(x, kernel)
+        else:
+            y = blocked_where_not_differentiated(stacked, in_place)(x, kernel)
+        y = y.reshape(batch, *(m * s for m in per_phase), channels)
         if self.use_bias:
             y = y + self.param("bias", nn.initializers.zeros, (channels,), jnp.float32).astype(self.dtype)
         return y

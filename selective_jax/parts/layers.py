@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import functools
+import math
 from typing import Any, Iterator, Sequence
 
 import flax.linen as nn
@@ -160,7 +161,7 @@ def conv2d(
     rows = _in_place_conv_rows(x, kernel, strides, padding, dilation)
     if rows is None:
         return whole(x, kernel, bias)
-    return _gradient_of(whole, functools.partial(_conv2d_in_place, padding=padding, rows=rows))(x, kernel, bias)
+    return blocked_where_not_differentiated(whole, functools.partial(_conv2d_in_place, padding=padding, rows=rows))(x, kernel, bias)
 
 
 def _lax_conv2d(x, kernel, strides, padding, dilation):
@@ -178,7 +179,7 @@ def _conv2d_whole(x, kernel, bias, strides, padding, dilation, kernel_gradient):
     return y if bias is None else map_rows(jnp.add, y, bias.reshape(1, 1, 1, -1))
 
 
-def _gradient_of(whole, blocked):
+def blocked_where_not_differentiated(whole, blocked):
     """``blocked`` (a loop over blocks of rows computing what ``whole`` does, in less
     memory) where nothing differentiates it, else ``whole``, forward and backward: a
     differentiated ``whole`` keeps its inputs for the backward pass anyway, so the loop
@@ -188,13 +189,16 @@ def _gradient_of(whole, blocked):
     return function
 
 
-def _rows_per_block(x: jax.Array, least: int = 1) -> int | None:
+def large_map_rows(x: jax.Array, least: int = 1) -> int | None:
     """Where ``x`` takes at least ``IN_PLACE_MIN_BYTES`` and its sizes are concrete (not
     jax.export's symbolic ones): the most rows (axis 1), a divisor of their number and at
     least ``least``, taking at most ``IN_PLACE_BLOCK_BYTES``; else None."""
-    if not all(isinstance(size, int) for size in x.shape) or x.nbytes < IN_PLACE_MIN_BYTES:
+    if not all(isinstance(size, int) for size in x.shape):
         return None
-    rows, row_bytes = x.shape[1], x.nbytes // x.shape[1]
+    nbytes = math.prod(x.shape) * jnp.dtype(x.dtype).itemsize
+    if nbytes < IN_PLACE_MIN_BYTES:
+        return None
+    rows, row_bytes = x.shape[1], nbytes // x.shape[1]
     fits = [r for r in range(least, rows + 1) if rows % r == 0 and r * row_bytes <= IN_PLACE_BLOCK_BYTES]
     return max(fits) if fits else None
 
@@ -206,7 +210,7 @@ def map_rows(function, first: jax.Array, *others: jax.Array) -> jax.Array:
     each block's result over ``first``'s: the result is computed once, in ``first``'s buffer
     where ``first`` is not used again, while XLA would recompute a cheap elementwise result
     inside each consumer it fuses into, keeping that result's inputs (whole maps) alive."""
-    rows = _rows_per_block(first)
+    rows = large_map_rows(first)
     if rows is None:
         return function(first, *others)
 
@@ -221,7 +225,7 @@ def map_rows(function, first: jax.Array, *others: jax.Array) -> jax.Array:
 
         return jax.lax.fori_loop(0, first.shape[1] // rows, block, first)
 
-    return _gradient_of(function, blocked)(first, *others)
+    return blocked_where_not_differentiated(function, blocked)(first, *others)
 
 
 def _in_place_conv_rows(x, kernel, strides, padding, dilation) -> int | None:
@@ -233,7 +237,7 @@ def _in_place_conv_rows(x, kernel, strides, padding, dilation) -> int | None:
         strides == (1, 1) and dilation == (1, 1) and in_channels == out_channels
         and padding[0] == ((kh - 1) // 2,) * 2 and sum(padding[1]) == kw - 1
     )
-    return _rows_per_block(x, max(padding[0][0], 1)) if same_shape else None
+    return large_map_rows(x, max(padding[0][0], 1)) if same_shape else None
 
 
 def _conv2d_in_place(x, kernel, bias, padding, rows):
@@ -501,10 +505,10 @@ def instance_norm(x: jax.Array, eps: float = NORM_EPS, relu: bool = False) -> ja
         y = ((x.astype(real) - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype)
         return nn.relu(y) if relu else y
 
-    rows = _rows_per_block(x)
+    rows = large_map_rows(x)
     if rows is None:
         return normalize(x, *moments(x))
-    return map_rows(normalize, x, *_gradient_of(moments, functools.partial(_moments_by_rows, rows=rows))(x))
+    return map_rows(normalize, x, *blocked_where_not_differentiated(moments, functools.partial(_moments_by_rows, rows=rows))(x))
 
 
 def _moments_by_rows(x: jax.Array, rows: int) -> tuple[jax.Array, jax.Array]:
