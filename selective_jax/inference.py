@@ -44,7 +44,7 @@ def prefer_memory_scheduler() -> None:
     """Ask XLA:CPU for its memory-minimising scheduler instead of the default
     concurrency-optimised one, unless ``XLA_FLAGS`` already chooses. XLA's plan of a
     full-resolution Middlebury forward (1984x2880, 4 iterations) drops from 9.97 to 4.32
-    GiB (Selective-RAFT) and from 15.4 to 8.2 GiB (Selective-IGEV, max_disp 768); at
+    GiB (Selective-RAFT) and from 15.8 to 7.4 GiB (Selective-IGEV, max_disp 768); at
     384x512 both schedules plan the same memory (Selective-IGEV: identical outputs).
 
     XLA reads ``XLA_FLAGS`` once, when JAX starts its backend, and ignores this option
