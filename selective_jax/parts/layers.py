@@ -54,7 +54,8 @@ def conv(
     ``kernel_size``, ``stride`` and ``padding`` take one int for every spatial axis
     or one value per axis; ``padding=None`` means ``kernel_size // 2``; ``groups`` and
     ``dilation`` as PyTorch's (``groups=C`` is a depthwise conv). Parameters are float32; ``dtype`` is
-    the compute dtype. 3D convolutions are a :class:`Conv3d` (``conv3d_lowering``). Built
+    the compute dtype. Groups-1 2D convolutions are a :class:`Conv2d`, 3D ones a :class:`Conv3d`
+    (``conv3d_lowering``), grouped ones Flax's ``nn.Conv``. Built
     inside a parent's ``@nn.compact``.
     """
     kernel = _per_axis(kernel_size, ndim)
