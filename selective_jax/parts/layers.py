@@ -97,14 +97,19 @@ class Conv2d(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         if x.ndim != 4:
             raise ValueError(f"Conv2d takes (batch, height, width, channels), got shape {x.shape}")
-        kernel = self.param(
-            "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, x.shape[-1], self.features), jnp.float32
-        )
-        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32) if self.use_bias else None
-        return conv2d(
-            x.astype(self.dtype), kernel.astype(self.dtype), self.strides, [(p, p) for p in self.padding],
-            self.dilation, bias=None if bias is None else bias.astype(self.dtype),
-        )
+        kernel, bias = _kernel_and_bias(self, x)
+        return conv2d(x.astype(self.dtype), kernel, self.strides, [(p, p) for p in self.padding], self.dilation, bias=bias)
+
+
+def _kernel_and_bias(module: nn.Module, x: jax.Array) -> tuple[jax.Array, jax.Array | None]:
+    """A conv module's ``kernel`` (*kernel_size, in, out), lecun-normal, and ``bias`` (out,),
+    zeros, or None without ``use_bias``: float32 parameters in ``module.dtype``, as
+    ``nn.Conv`` makes them."""
+    shape = (*module.kernel_size, x.shape[-1], module.features)
+    kernel = module.param("kernel", nn.initializers.lecun_normal(), shape, jnp.float32).astype(module.dtype)
+    if not module.use_bias:
+        return kernel, None
+    return kernel, module.param("bias", nn.initializers.zeros, (module.features,), jnp.float32).astype(module.dtype)
 
 
 @contextlib.contextmanager
@@ -470,13 +475,9 @@ class Conv3d(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         if x.ndim != 5:
             raise ValueError(f"Conv3d takes (batch, depth, height, width, channels), got shape {x.shape}")
-        kernel = self.param(
-            "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, x.shape[-1], self.features), jnp.float32
-        )
-        y = conv3d(x.astype(self.dtype), kernel.astype(self.dtype), self.strides, self.padding, self.lowering)
-        if self.use_bias:
-            y = y + self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32).astype(self.dtype)
-        return y
+        kernel, bias = _kernel_and_bias(self, x)
+        y = conv3d(x.astype(self.dtype), kernel, self.strides, self.padding, self.lowering)
+        return y if bias is None else y + bias
 
 
 def _per_axis(value: int | Sequence[int], ndim: int) -> tuple[int, ...]:
