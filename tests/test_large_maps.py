@@ -19,6 +19,7 @@ import pytest
 
 from selective_jax.parts import layers
 from selective_jax.parts.encoders import ContextEncoder, FeatureEncoder
+from selective_jax.parts.geometry import combined_geometry_volume, lookup_geometry
 
 
 def by_rows(monkeypatch, rows_bytes: int) -> None:
@@ -217,3 +218,69 @@ def test_transposed_conv_in_place_is_its_stacked_phases(monkeypatch, shape):
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     for got_grad, want_grad in zip(jax.tree_util.tree_leaves(got_grads), jax.tree_util.tree_leaves(want_grads)):
         np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-6, atol=1e-6)
+
+
+def test_large_geometry_volume_pools_its_levels_at_the_taps(monkeypatch):
+    """A large geometry volume keeps level 0 only; its coarser levels' taps, pooled from
+    level 0 under each tap, are the stored pyramid's bit for bit (positions inside, at the
+    edges and outside every level, fractional), and so are the gradients; the correlation,
+    computed after the volume, is the same to float32 rounding (XLA fuses the dependency's
+    zero into the product)."""
+    rng = np.random.default_rng(0)
+    geo = jnp.asarray(rng.standard_normal((2, 24, 3, 8, 4)), jnp.float32)  # D = 24: levels 24, 12, 6, 3
+    left, right = (jnp.asarray(rng.standard_normal((2, 3, 8, 6)), jnp.float32) for _ in range(2))
+    disp = jnp.asarray(rng.uniform(-6.0, 30.0, (2, 3, 8)), jnp.float32).at[0, 0, :3].set(jnp.asarray([0.0, 23.0, 8.5]))
+    out_grad = jnp.asarray(rng.standard_normal((2, 3, 8, 4 * 5 * 5)), jnp.float32)
+
+    def run(geo):
+        stored = len(combined_geometry_volume(left, right, geo, 4).geometry)
+        features, vjp = jax.vjp(lambda g: lookup_geometry(combined_geometry_volume(left, right, g, 4), disp, 2), geo)
+        return stored, features, vjp(out_grad)[0]
+
+    # A fresh function per jit: JAX reuses a function's trace, made before the patch.
+    stored, want, want_grad = jax.jit(lambda g: run(g))(geo)
+    assert stored == 4
+    monkeypatch.setattr(layers, "IN_PLACE_MIN_BYTES", 1)
+    stored, got, got_grad = jax.jit(lambda g: run(g))(geo)
+    assert stored == 1
+    got, want = (np.asarray(x).reshape(2, 3, 8, 4, 4 + 1, 5) for x in (got, want))  # levels, [C, corr], taps
+    np.testing.assert_array_equal(got[..., :4, :], want[..., :4, :])
+    np.testing.assert_allclose(got[..., 4, :], want[..., 4, :], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_volume_conv_norm_and_attention_in_place_are_the_whole_volumes(monkeypatch, batch):
+    """A large cost volume through a same-shape 3D conv (in place, 3 of 12 planes per step:
+    each batch item's first and last steps read zeros past its ends), batch norm and
+    LeakyReLU in one pass, a biased same-shape 3D conv and the feature attention's product
+    over it: the whole volumes' values and gradients."""
+    from selective_jax.parts.conv_blocks import BasicConv, FeatureAttention
+
+    class VolumeBlock(nn.Module):
+        @nn.compact
+        def __call__(self, volume, features):
+            volume = BasicConv(6, ndim=3, conv3d_lowering="conv2d", name="stem")(volume)
+            volume = layers.Conv3d(6, (3, 3, 3), (1, 1, 1), (1, 1, 1), lowering="conv2d", name="biased")(volume)
+            return FeatureAttention(6, name="attention")(volume, features)
+
+    rng = np.random.default_rng(5)
+    volume = jnp.asarray(rng.standard_normal((batch, 12, 5, 7, 6)), jnp.float32)
+    features = jnp.asarray(rng.standard_normal((batch, 5, 7, 16)), jnp.float32)
+    module = VolumeBlock()
+    variables = module.init(jax.random.PRNGKey(0), volume, features)
+    variables = jax.tree_util.tree_map(lambda v: v + jnp.asarray(rng.uniform(0.1, 0.5, v.shape), v.dtype), variables)
+
+    def run():
+        y, vjp = jax.vjp(lambda v, a, b: module.apply(v, a, b), variables, volume, features)
+        return jax.jit(lambda v, a, b: module.apply(v, a, b))(variables, volume, features), vjp(jnp.ones_like(y))
+
+    want, want_grads = run()
+    by_rows(monkeypatch, 2 * 5 * 7 * 6 * 4)
+    monkeypatch.setattr(layers, "CONV3D_BLOCK_BYTES", 3 * 5 * 7 * 6 * 4)
+    assert has_loop(lambda v, a, b: module.apply(v, a, b), variables, volume, features)
+    got, got_grads = run()
+    scale = float(jnp.abs(want).max())
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6 * scale)
+    for got_grad, want_grad in zip(jax.tree_util.tree_leaves(got_grads), jax.tree_util.tree_leaves(want_grads)):
+        np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-5, atol=1e-5 * float(jnp.abs(want_grad).max()))

@@ -33,6 +33,7 @@ from selective_jax.parts.layers import (
     frozen_batch_norm,
     instance_norm,
     large_map_rows,
+    map_rows,
     resize_nearest,
 )
 
@@ -205,13 +206,15 @@ class BatchNorm3d(nn.Module):
     ``batch_stats`` mutable): normalise with the batch mean and biased variance over
     (batch, depth, height, width), and update the running averages with the batch mean
     and the *unbiased* variance, as PyTorch does (Flax's own BatchNorm would store the
-    biased one). Statistics are computed in at least float32.
+    biased one). Statistics are computed in at least float32. A LeakyReLU of
+    ``negative_slope``, if given, follows; in eval, over a large volume, in the same pass
+    (:func:`~selective_jax.parts.layers.map_rows`).
     """
 
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(self, x: jax.Array, train: bool = False, negative_slope: float | None = None) -> jax.Array:
         channels = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (channels,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (channels,), jnp.float32)
@@ -219,17 +222,22 @@ class BatchNorm3d(nn.Module):
         running_var = self.variable("batch_stats", "var", jnp.ones, (channels,), jnp.float32)
         real = jnp.promote_types(x.dtype, jnp.float32)
         scale, bias = scale.astype(real), bias.astype(real)
+        activate = (lambda y: y) if negative_slope is None else functools.partial(nn.leaky_relu, negative_slope=negative_slope)
         if not train:
             mean, var = running_mean.value.astype(real), running_var.value.astype(real)
-            y = (x.astype(real) - mean) * jax.lax.rsqrt(var + NORM_EPS) * scale + bias
-            return y.astype(self.dtype)
+
+            def normalize(x, mean, var, scale, bias):
+                return activate(((x.astype(real) - mean) * jax.lax.rsqrt(var + NORM_EPS) * scale + bias).astype(self.dtype))
+
+            per_channel = (1,) * (x.ndim - 1) + (channels,)
+            return map_rows(normalize, x, *(a.reshape(per_channel) for a in (mean, var, scale, bias)))
         y, mean, var = batch_norm_with_batch_stats(x.astype(real), scale, bias)
         if not self.is_initializing():
             count = x.size // channels
             unbiased = jax.lax.stop_gradient(var) * (count / max(count - 1, 1))
             running_mean.value = (1 - BN_MOMENTUM) * running_mean.value + BN_MOMENTUM * jax.lax.stop_gradient(mean)
             running_var.value = (1 - BN_MOMENTUM) * running_var.value + BN_MOMENTUM * unbiased
-        return y.astype(self.dtype)
+        return activate(y.astype(self.dtype))
 
 
 class BasicConv(nn.Module):
@@ -268,7 +276,8 @@ class BasicConv(nn.Module):
         if self.norm == "instance":
             x = instance_norm(x)
         elif self.norm == "batch" and self.ndim == 3:
-            x = BatchNorm3d(self.dtype, name="bn")(x, train)
+            slope = self.negative_slope if self.activation else None
+            return BatchNorm3d(self.dtype, name="bn")(x, train, negative_slope=slope)  # one pass over a volume
         elif self.norm == "batch":
             x = frozen_batch_norm(dtype=self.dtype, name="bn")(x)
         if self.activation:
@@ -318,4 +327,4 @@ class FeatureAttention(nn.Module):
             features.shape[-1] // 2, kernel_size=1, padding=0, norm="batch", dtype=self.dtype, name="feat_att_0"
         )(features)
         gate = conv(self.cost_channels, kernel_size=1, padding=0, dtype=self.dtype, name="feat_att_1")(gate)
-        return nn.sigmoid(gate)[:, None] * cost
+        return map_rows(jnp.multiply, cost, nn.sigmoid(gate)[:, None])  # over a large volume, in place

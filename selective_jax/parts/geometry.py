@@ -15,6 +15,17 @@ At level i both are sampled at 2r+1 integer offsets around ``position / 2**i``
 (linear interpolation, zeros outside, as the official ``grid_sample(...,
 align_corners=True)``) and concatenated per level as [geometry (C * (2r+1), channel
 major), correlation (2r+1)]: ``corr_levels * (C + 1) * (2r+1)`` features.
+
+A large geometry volume (:func:`~selective_jax.parts.layers.is_large_map`: at full
+resolution, not at training or KITTI sizes) keeps only its level 0: a coarser level's
+looked-up entries are pooled from level 0's entries under them, by the same pairs in the
+same order, so the features are the stored pyramid's bit for bit (each lookup gathers
+2**i entries per tap at level i instead of one). And the correlation pyramid is then
+computed after the geometry volume (:func:`~selective_jax.parts.layers.after`), not while the group-wise volume and the
+first 3D conv's output, 2 GiB each at Middlebury's 1984x2880 (max_disp 768), are alive
+beside each other. XLA's plan of that forward: 7.38 -> 6.31 GiB with both (7.22 with only
+the first, 7.34 with only the second: its buffers are placed by size, and a volume alive
+across the 2 GiB pair sits above both for the rest of the forward).
 """
 
 from __future__ import annotations
@@ -25,10 +36,13 @@ import jax
 import jax.numpy as jnp
 
 from selective_jax.parts.correlation import lookup_row, pool_pairs
+from selective_jax.parts.layers import after, is_large_map
 
 
 class CombinedGeometryVolume(NamedTuple):
-    """geometry[i]: (B, D / 2**i, H, W, C); correlation[i]: (B, H, W, W / 2**i).
+    """geometry[i]: (B, D / 2**i, H, W, C); correlation[i]: (B, H, W, W / 2**i). Where
+    ``geometry`` holds fewer levels than ``correlation`` (a large volume: level 0 only),
+    the others are pooled from level 0 at the looked-up taps.
 
     The IGEV family's cost volume; the refinement state is the (positive) disparity."""
 
@@ -55,12 +69,20 @@ def all_pairs_correlation(left: jax.Array, right: jax.Array) -> jax.Array:
 def combined_geometry_volume(
     match_left: jax.Array, match_right: jax.Array, geo_volume: jax.Array, num_levels: int
 ) -> CombinedGeometryVolume:
-    """Both pyramids. geo_volume is the hourglass output (B, D, H, W, C)."""
+    """Both pyramids (a large geometry volume: its level 0 only, the correlation computed
+    after it). geo_volume is the hourglass output (B, D, H, W, C)."""
     real = jnp.promote_types(geo_volume.dtype, jnp.float32)
     geometry = [geo_volume.astype(real)]
+    large = is_large_map(geometry[0])
+    if large:
+        match_left, match_right = after(match_left, geo_volume), after(match_right, geo_volume)
     correlation = [all_pairs_correlation(match_left, match_right)]
-    for _ in range(num_levels - 1):
-        geometry.append(pool_pairs(geometry[-1], axis=1))
+    stored_levels = 1 if large else num_levels
+    for level in range(1, num_levels):
+        if geo_volume.shape[1] < 2**level:
+            raise ValueError("the geometry pyramid ran out of disparities: use fewer corr_levels or a larger max_disp")
+        if level < stored_levels:
+            geometry.append(pool_pairs(geometry[-1], axis=1))
         correlation.append(pool_pairs(correlation[-1]))
     return CombinedGeometryVolume(tuple(geometry), tuple(correlation))
 
@@ -80,14 +102,42 @@ def lookup_disparity_axis(geometry: jax.Array, disp: jax.Array, radius: int) -> 
     return values[..., :-1] * (1.0 - weight) + values[..., 1:] * weight
 
 
+def lookup_pooled_disparity_axis(geometry: jax.Array, disp: jax.Array, radius: int, level: int) -> jax.Array:
+    """:func:`lookup_disparity_axis` of the pyramid's ``level`` (D // 2**level entries,
+    each ``level`` rounds of :func:`pool_pairs` over 2**level consecutive entries of level
+    0) from level 0 ``geometry``, pooling only the entries under each looked-up tap. disp
+    is in the level's units. A map over the 2r+2 taps gathers one tap's entries at a time."""
+    factor = 2**level
+    length = geometry.shape[1] // factor
+    x0 = jnp.floor(disp)
+    weight = (disp - x0)[..., None, None]
+    first = x0.astype(jnp.int32) - radius
+    under = jnp.arange(factor, dtype=jnp.int32)[:, None, None]
+
+    def tap(offset: jax.Array) -> jax.Array:
+        index = first + offset
+        inside = (index >= 0) & (index < length)
+        entries = jnp.clip(index, 0, length - 1)[:, None] * factor + under  # (B, 2**level, H, W)
+        values = jnp.take_along_axis(geometry, entries[..., None], axis=1)
+        for _ in range(level):
+            values = pool_pairs(values, axis=1)
+        return jnp.where(inside[..., None], values[:, 0], 0.0)  # (B, H, W, C)
+
+    values = jnp.moveaxis(jax.lax.map(tap, jnp.arange(2 * radius + 2, dtype=jnp.int32)), 0, -1)
+    return values[..., :-1] * (1.0 - weight) + values[..., 1:] * weight
+
+
 def lookup_geometry(volume: CombinedGeometryVolume, disp: jax.Array, radius: int) -> jax.Array:
     """Features at disparity ``disp`` (B, H, W): (B, H, W, levels * (C + 1) * (2r+1))."""
     batch, height, width = disp.shape
     match_x = jnp.arange(width, dtype=disp.dtype) - disp
     features = []
-    for i, (geometry, correlation) in enumerate(zip(volume.geometry, volume.correlation)):
+    for i, correlation in enumerate(volume.correlation):
         scale = 2.0**i
-        taps = lookup_disparity_axis(geometry, disp / scale, radius)
+        if i < len(volume.geometry):
+            taps = lookup_disparity_axis(volume.geometry[i], disp / scale, radius)
+        else:
+            taps = lookup_pooled_disparity_axis(volume.geometry[0], disp / scale, radius, i)
         features.append(taps.reshape(batch, height, width, -1))
         features.append(lookup_row(correlation, match_x / scale, radius))
     return jnp.concatenate(features, axis=-1)

@@ -195,29 +195,44 @@ def blocked_where_not_differentiated(whole, blocked):
     return function
 
 
-def large_map_rows(x: jax.Array, least: int = 1) -> int | None:
-    """Where ``x`` takes at least ``IN_PLACE_MIN_BYTES`` and its sizes are concrete (not
-    jax.export's symbolic ones): the most rows (axis 1), a divisor of their number and at
-    least ``least``, taking at most ``IN_PLACE_BLOCK_BYTES``; else None."""
+def after(x: jax.Array, dependency: jax.Array) -> jax.Array:
+    """``x``, computed after ``dependency``: plus a zero made from one of its entries (NaN
+    where that entry is NaN; no gradient). XLA:CPU removes optimisation barriers before
+    it schedules, and its copy insertion orders only by data, so only a data dependency
+    orders two computations."""
+    first = dependency[(0,) * dependency.ndim]
+    zero = jax.lax.stop_gradient(jnp.minimum(jnp.abs(first), 0.0)).astype(x.dtype)
+    return x + zero
+
+
+def is_large_map(x: jax.Array) -> bool:
+    """``x`` takes at least ``IN_PLACE_MIN_BYTES`` and its sizes are concrete (not
+    jax.export's symbolic ones)."""
     if not all(isinstance(size, int) for size in x.shape):
+        return False
+    return math.prod(x.shape) * jnp.dtype(x.dtype).itemsize >= IN_PLACE_MIN_BYTES
+
+
+def large_map_rows(x: jax.Array, least: int = 1) -> int | None:
+    """Where ``x`` is large (:func:`is_large_map`): the most rows (axis 1), a divisor of
+    their number and at least ``least``, taking at most ``IN_PLACE_BLOCK_BYTES``; else None."""
+    if not is_large_map(x):
         return None
     nbytes = math.prod(x.shape) * jnp.dtype(x.dtype).itemsize
-    if nbytes < IN_PLACE_MIN_BYTES:
-        return None
     rows, row_bytes = x.shape[1], nbytes // x.shape[1]
     fits = [r for r in range(least, rows + 1) if rows % r == 0 and r * row_bytes <= IN_PLACE_BLOCK_BYTES]
     return max(fits) if fits else None
 
 
 def map_rows(function, first: jax.Array, *others: jax.Array) -> jax.Array:
-    """``function(first, *others)``, an elementwise function that returns ``first``'s shape
-    and dtype, of ``others`` of ``first``'s shape or broadcast against it with one row.
-    Where ``first`` is large (:func:`_rows_per_block`), a loop over blocks of rows writes
+    """``function(first, *others)``, an elementwise function that returns ``first``'s shape,
+    of ``others`` of ``first``'s shape or broadcast against it with one row. Where
+    ``first`` is large (:func:`large_map_rows`) and the result has its dtype, a loop over blocks of rows writes
     each block's result over ``first``'s: the result is computed once, in ``first``'s buffer
     where ``first`` is not used again, while XLA would recompute a cheap elementwise result
     inside each consumer it fuses into, keeping that result's inputs (whole maps) alive."""
     rows = large_map_rows(first)
-    if rows is None:
+    if rows is None or jax.eval_shape(function, first, *others).dtype != first.dtype:
         return function(first, *others)
 
     def blocked(first, *others):
@@ -237,7 +252,7 @@ def map_rows(function, first: jax.Array, *others: jax.Array) -> jax.Array:
 def _in_place_conv_rows(x, kernel, strides, padding, dilation) -> int | None:
     """The output rows per step where :func:`_conv2d_in_place` applies: a stride-1,
     undilated conv whose output has the input's shape (odd kernel height, symmetric row
-    padding) and a large input (:func:`_rows_per_block`, at least the row padding); else None."""
+    padding) and a large input (:func:`large_map_rows`, at least the row padding); else None."""
     kh, kw, in_channels, out_channels = kernel.shape
     same_shape = (
         strides == (1, 1) and dilation == (1, 1) and in_channels == out_channels
@@ -399,7 +414,8 @@ def conv3d(
     more than ``block_bytes`` (default ``CONV3D_BLOCK_BYTES``), they are computed in
     blocks by a loop, each block from the input planes it reads (zeros past either end):
     then neither a padded copy of the volume nor a depth-shifted copy per tap is alive,
-    which at full Middlebury resolution are 2 GiB each.
+    which at full Middlebury resolution are 2 GiB each. A large same-shape stride-1 one
+    overwrites its input where nothing differentiates it (:func:`_conv3d_in_place`).
     """
     if resolve_conv3d_lowering(lowering) == "conv3d":
         return jax.lax.conv_general_dilated(
@@ -412,6 +428,23 @@ def conv3d(
         raise ValueError(f"3D convolution of depth {depth + 2 * depth_pad} (padded) with a depth-{kernel.shape[0]} kernel")
     limit = CONV3D_BLOCK_BYTES if block_bytes is None else block_bytes
     per_block = _planes_per_block(x, kernel, strides, padding, out_depth, limit)
+    whole = functools.partial(_conv3d_by_blocks, strides=strides, padding=padding, per_block=per_block)
+    same_shape = (
+        tuple(strides) == (1, 1, 1) and kernel.shape[3] == kernel.shape[4]
+        and all(2 * p + 1 == k for p, k in zip(padding, kernel.shape[:3]))
+    )
+    if same_shape and per_block < out_depth and per_block >= depth_pad and is_large_map(x):
+        return blocked_where_not_differentiated(
+            whole, functools.partial(_conv3d_in_place, padding=padding, per_block=per_block)
+        )(x, kernel)
+    return whole(x, kernel)
+
+
+def _conv3d_by_blocks(x, kernel, strides, padding, per_block):
+    """:func:`conv3d` "conv2d", ``per_block`` output planes at a time."""
+    depth_stride, depth_pad = strides[0], padding[0]
+    batch, depth, height, width, channels = x.shape
+    out_depth = (depth + 2 * depth_pad - kernel.shape[0]) // depth_stride + 1
     if per_block == out_depth:
         padded = jnp.pad(x, ((0, 0), (depth_pad, depth_pad), (0, 0), (0, 0), (0, 0)))
         return _conv3d_over_depth_taps(padded, kernel, strides, padding)
@@ -429,6 +462,45 @@ def conv3d(
     with prefer_tap_kernel_gradients():  # a rolled loop
         out = jax.lax.map(block, jnp.arange(batch * blocks))
     return out.reshape(batch, out_depth, *out.shape[2:])
+
+
+def _conv3d_in_place(x, kernel, padding, per_block):
+    """A same-shape stride-1 3D conv of a large volume by a loop over blocks of
+    ``per_block`` output planes, each written over the input planes it replaces (as
+    :func:`_conv2d_in_place` does with rows): the volume (2 GiB at full Middlebury
+    resolution) is not alive twice. A block reads its planes, the ``padding[0]`` planes
+    after it (not yet overwritten) and the ones before, kept from the block before; zeros
+    past either end of each batch item's volume. The products and their order are
+    :func:`_conv3d_over_depth_taps`'s."""
+    batch, depth, height, width, channels = x.shape
+    halo = padding[0]
+    blocks = depth // per_block
+    pads = [(p, p) for p in padding[1:]]
+
+    def block(index, carry):
+        out, own_planes = carry
+        item, top = index // blocks, (index % blocks) * per_block
+        first_block, last_block = index % blocks == 0, index % blocks == blocks - 1
+        preceding = jnp.where(first_block, 0.0, own_planes[per_block - halo:][None]).astype(x.dtype)
+        planes = jax.lax.dynamic_slice(out, (item, top, 0, 0, 0), (1, per_block, height, width, channels))
+        following = jax.lax.dynamic_slice(
+            out, (item, jnp.minimum(top + per_block, depth - halo), 0, 0, 0), (1, halo, height, width, channels)
+        )
+        following = jnp.where(last_block, 0.0, following).astype(x.dtype)
+        window = jnp.concatenate([preceding, planes, following], axis=1)[0]
+        tap_planes = [window[tap:tap + per_block] for tap in range(kernel.shape[0])]
+        total = None
+        for tap, tap_input in enumerate(tap_planes):
+            y = _lax_conv2d(tap_input, kernel[tap], (1, 1), pads, (1, 1))
+            total = y if total is None else total + y
+        # The centre tap's input, the block's own planes, is carried (the next block's
+        # planes before are its last ones): an input of a product, it is read from the
+        # volume before the update. Anything read from the volume that does not feed the
+        # update would make XLA copy the whole volume every step.
+        return jax.lax.dynamic_update_slice(out, total[None].astype(x.dtype), (item, top, 0, 0, 0)), tap_planes[halo]
+
+    last = jnp.zeros((per_block, height, width, channels), x.dtype)
+    return jax.lax.fori_loop(0, batch * blocks, block, (x, last))[0]
 
 
 def _planes_per_block(x, kernel, strides, padding, out_depth: int, limit: int) -> int:
@@ -477,7 +549,7 @@ class Conv3d(nn.Module):
             raise ValueError(f"Conv3d takes (batch, depth, height, width, channels), got shape {x.shape}")
         kernel, bias = _kernel_and_bias(self, x)
         y = conv3d(x.astype(self.dtype), kernel, self.strides, self.padding, self.lowering)
-        return y if bias is None else y + bias
+        return y if bias is None else map_rows(jnp.add, y, bias.reshape(1, 1, 1, 1, -1))
 
 
 def _per_axis(value: int | Sequence[int], ndim: int) -> tuple[int, ...]:
