@@ -32,8 +32,9 @@ RUN = [f"--config.num_steps={STEPS}", "--config.checkpoint_every=2", "--config.l
        "--config.data.num_pairs=40", "--config.data.crop_size=32,64", "--config.validation.num_pairs=2",
        "--config.validation.height=32", "--config.validation.width=64",
        "--config.arch.corr_radius=2", "--config.arch.n_gru_layers=1", "--config.arch.corr_levels=1"]
-# XLA:CPU compiles these programs about 3x faster without LLVM's optimisations; every run
-# here uses the same flags, so the runs compared execute the same code.
+# XLA:CPU compiles these programs about 2-3x faster without LLVM's optimisations (a tiny
+# Selective-IGEV training step: 127 -> 61 s), and a tiny model's steps run about 1.5x
+# longer; every run a test compares uses the same flags, so they execute the same code.
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 RUN_TIMEOUT = 300  # seconds for one run: a hang fails this test, not the suite
 DEATH_NOTICED = 60  # seconds the survivor may take to stop once the other process is killed

@@ -22,6 +22,7 @@ from selective_jax.training import trainer as training
 from selective_jax.training.loss import sequence_loss
 from tests.test_eval import random_variables
 from tests.test_models import _convolutions_by_kernel_gradient
+from tests.test_multihost import FAST_COMPILE
 
 SELECTIVE_RAFT = get_model_spec("selective_raft")
 
@@ -174,12 +175,12 @@ def test_non_finite_step_freezes_the_state_and_names_the_step(tmp_path):
         training._stop_if_non_finite(state, Manager(), tmp_path)
 
 
-def _run(script: str, env_extra: dict | None = None) -> str:
-    """Run ``script`` in a fresh Python process. It inherits the session's persistent
-    compilation cache (``tests/conftest.py``): the runs below compile the same programs,
-    and the tiny model's init (its costliest compile, ~35 s) is the one ``test_reliability``
-    compiles for the same architecture."""
-    env = dict(os.environ, **(env_extra or {}))
+def _run(script: str, extra_xla_flags: str = "") -> str:
+    """Run ``script`` in a fresh Python process, compiling without LLVM's optimisations
+    (``FAST_COMPILE``: the runs a test compares all compile so). It inherits the session's
+    persistent compilation cache (``tests/conftest.py``): the runs below compile the same
+    programs."""
+    env = dict(os.environ, XLA_FLAGS=f"{FAST_COMPILE} {extra_xla_flags}".strip())
     result = subprocess.run(
         [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
     )
@@ -223,7 +224,7 @@ print(json.dumps({{"loss": out[1][0], "loss_gap": abs(out[1][0] - out[2][0]),
                   "param_gap": gap(out[1][1], out[2][1]), "stats_gap": gap(out[1][2], out[2][2]),
                   "stats_moved": gap(initial_stats, out[1][2])}}))
 """
-    stdout = _run(script, {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    stdout = _run(script, "--xla_force_host_platform_device_count=2")
     return json.loads(stdout.strip().splitlines()[-1])
 
 
