@@ -198,8 +198,7 @@ def blocked_where_not_differentiated(whole, blocked):
 def after(x: jax.Array, dependency: jax.Array) -> jax.Array:
     """``x``, computed after ``dependency``: plus a zero made from one of its entries (NaN
     where that entry is NaN; no gradient). XLA:CPU removes optimisation barriers before
-    it schedules, and its copy insertion orders only by data, so only a data dependency
-    orders two computations."""
+    it schedules, so only a data dependency orders two computations."""
     first = dependency[(0,) * dependency.ndim]
     zero = jax.lax.stop_gradient(jnp.minimum(jnp.abs(first), 0.0)).astype(x.dtype)
     return x + zero
