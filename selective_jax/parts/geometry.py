@@ -21,9 +21,9 @@ resolution, not at training or KITTI sizes) keeps only its level 0: a coarser le
 looked-up entries are pooled from level 0's entries under them, by the same pairs in the
 same order, so the features are the stored pyramid's bit for bit (each lookup gathers
 2**i entries per tap at level i instead of one). And the correlation pyramid is then
-computed after the geometry volume (:func:`~selective_jax.parts.layers.after`), not while the group-wise volume and the
-first 3D conv's output, 2 GiB each at Middlebury's 1984x2880 (max_disp 768), are alive
-beside each other. XLA's plan of that forward: 7.38 -> 6.31 GiB with both (7.22 with only
+computed after the geometry volume (:func:`~selective_jax.parts.layers.after`), not while
+the group-wise volume and the first 3D conv's output, 2 GiB each at Middlebury's
+1984x2880 (max_disp 768), are alive beside each other. XLA's plan of that forward: 7.38 -> 6.31 GiB with both (7.22 with only
 the first, 7.34 with only the second: its buffers are placed by size, and a volume alive
 across the 2 GiB pair sits above both for the rest of the forward).
 """

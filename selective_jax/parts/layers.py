@@ -488,10 +488,7 @@ def _conv3d_in_place(x, kernel, padding, per_block):
         following = jnp.where(last_block, 0.0, following).astype(x.dtype)
         window = jnp.concatenate([preceding, planes, following], axis=1)[0]
         tap_planes = [window[tap:tap + per_block] for tap in range(kernel.shape[0])]
-        total = None
-        for tap, tap_input in enumerate(tap_planes):
-            y = _lax_conv2d(tap_input, kernel[tap], (1, 1), pads, (1, 1))
-            total = y if total is None else total + y
+        total = _sum_over_depth_taps(tap_planes, kernel, lambda planes, k: _lax_conv2d(planes, k, (1, 1), pads, (1, 1)))
         # The centre tap's input, the block's own planes, is carried (the next block's
         # planes before are its last ones): an input of a product, it is read from the
         # volume before the update. Anything read from the volume that does not feed the
@@ -519,15 +516,23 @@ def _conv3d_over_depth_taps(padded: jax.Array, kernel: jax.Array, strides: Seque
     depth_stride = strides[0]
     batch, depth, height, width, channels = padded.shape
     out_depth = (depth - kernel.shape[0]) // depth_stride + 1
-    total = None
-    for tap in range(kernel.shape[0]):
-        planes = padded[:, tap:tap + depth_stride * (out_depth - 1) + 1:depth_stride]
-        y = conv2d(
-            planes.reshape(batch * out_depth, height, width, channels), kernel[tap], strides[1:],
-            [(p, p) for p in padding[1:]],
-        )
-        total = y if total is None else total + y
+    tap_planes = [
+        padded[:, tap:tap + depth_stride * (out_depth - 1) + 1:depth_stride].reshape(batch * out_depth, height, width, channels)
+        for tap in range(kernel.shape[0])
+    ]
+    pads = [(p, p) for p in padding[1:]]
+    total = _sum_over_depth_taps(tap_planes, kernel, lambda planes, k: conv2d(planes, k, strides[1:], pads))
     return total.reshape(batch, out_depth, *total.shape[1:])
+
+
+def _sum_over_depth_taps(tap_planes, kernel, convolve):
+    """The sum over the kernel's depth taps, in order, of ``convolve`` of each tap's input
+    planes with that tap's 2D kernel."""
+    total = None
+    for tap, planes in enumerate(tap_planes):
+        y = convolve(planes, kernel[tap])
+        total = y if total is None else total + y
+    return total
 
 
 class Conv3d(nn.Module):
