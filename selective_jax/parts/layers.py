@@ -132,7 +132,7 @@ def resolve_kernel_gradient(kernel_gradient: str) -> str:
     against a 0.22 s forward), and 7-60x slower again inside a rolled loop
     (jax-ml/jax#12868); as matrix products (one per kernel tap, or per block of rows
     of input patches where a tap has few channels) it runs 1.5-6x faster at training sizes
-    and as fast inside loops, but costs 0.03-0.2 s more to compile per convolution, more
+    and as fast inside loops, but costs 0.1-0.3 s more to compile per convolution, more
     than it saves in a run of a few steps (a test, a gradient check). cuDNN and TPUs have
     their own kernels."""
     if kernel_gradient not in KERNEL_GRADIENTS:
@@ -316,26 +316,25 @@ def _pad_spatial(array, pads):
 
 
 def _strided_window(array, top, left, size, step):
-    """``array[:, top + step[0] * a, left + step[1] * b]`` for ``a, b`` in ``size``;
-    ``top`` and ``left`` may be traced (a loop's tap)."""
-    span = [s * (n - 1) + 1 for s, n in zip(step, size)]
-    starts = [jnp.asarray(start, jnp.int32) for start in (0, top, left, 0)]  # one index type, x64 or not
-    window = jax.lax.dynamic_slice(array, starts, (array.shape[0], *span, array.shape[3]))
-    return window[:, ::step[0], ::step[1]]
+    """``array[:, top + step[0] * a, left + step[1] * b]`` for ``a, b`` in ``size``."""
+    return array[:, top:top + step[0] * (size[0] - 1) + 1:step[0], left:left + step[1] * (size[1] - 1) + 1:step[1]]
 
 
 def _kernel_gradient_by_taps(x, out_grad, kernel_shape, strides, padding, dilation):
     """``sum over batch and output pixels p of x[s * p + tap] (outer) out_grad[p]``, one
-    matrix product per tap, a loop over the taps: one window copy and one product compiled
-    per convolution, not one per tap (a 3x3 conv's gradient compiled 0.25 -> 0.20 s, and
-    ran 166 -> 142 ms at 80x184, 128 channels). The operand shifted per tap is a window
-    copy; with stride 1 that can be the output gradient instead of the input
-    (``out_grad[q - tap]`` against ``x[q]``), the one with fewer channels, which moves less
-    memory."""
+    matrix product per tap. The operand shifted per tap is a window copy; with stride 1
+    that can be the output gradient instead of the input (``out_grad[q - tap]`` against
+    ``x[q]``), the one with fewer channels, which moves less memory."""
     kh, kw, in_channels, out_channels = kernel_shape
     _, out_h, out_w, _ = out_grad.shape
     _, in_h, in_w, _ = x.shape
     accumulate = jnp.promote_types(x.dtype, jnp.float32)
+
+    def windows(array, pads, starts, size, step):
+        padded = _pad_spatial(array, pads)
+        for top, left in starts:
+            yield _strided_window(padded, top, left, size, step)
+
     taps = [(i * dilation[0], j * dilation[1]) for i in range(kh) for j in range(kw)]
     shift_out_grad = strides == (1, 1) and out_channels < in_channels
     if shift_out_grad:
@@ -343,28 +342,25 @@ def _kernel_gradient_by_taps(x, out_grad, kernel_shape, strides, padding, dilati
         low = [(k - 1) * d - p[0] for k, d, p in zip((kh, kw), dilation, padding)]
         high = [p[0] + n - m for p, n, m in zip(padding, (in_h, in_w), (out_h, out_w))]
         starts = [(low[0] + padding[0][0] - top, low[1] + padding[1][0] - left) for top, left in taps]
-        shifted, size, step = _pad_spatial(out_grad, tuple(zip(low, high))), (in_h, in_w), (1, 1)
+        shifted = windows(out_grad, tuple(zip(low, high)), starts, (in_h, in_w), (1, 1))
         fixed, channels = x.reshape(-1, in_channels), out_channels
     else:
-        starts, shifted, size, step = taps, _pad_spatial(x, padding), (out_h, out_w), strides
+        shifted = windows(x, padding, taps, (out_h, out_w), strides)
         fixed, channels = out_grad.reshape(-1, out_channels), in_channels
-
-    def product(start):
-        window = _strided_window(shifted, start[0], start[1], size, step).reshape(-1, channels)
+    # Each product is (out, in): the output gradient's rows on the left, XLA:CPU's fast order.
+    products = []
+    for window in shifted:
+        window = window.reshape(-1, channels)
         lhs, rhs = (window, fixed) if shift_out_grad else (fixed, window)
-        # (out, in): the output gradient's rows on the left, XLA:CPU's fast order.
-        return jax.lax.dot_general(lhs, rhs, (((0,), (0,)), ((), ())), preferred_element_type=accumulate)
-
-    products = jax.lax.map(product, jnp.asarray(starts, jnp.int32))
-    return products.reshape(kh, kw, out_channels, in_channels).transpose(0, 1, 3, 2)
+        products.append(jax.lax.dot_general(lhs, rhs, (((0,), (0,)), ((), ())), preferred_element_type=accumulate))
+    return jnp.stack(products).reshape(kh, kw, out_channels, in_channels).transpose(0, 1, 3, 2)
 
 
 def _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dilation):
     """:func:`_kernel_gradient_by_taps` where kernel taps x input channels are at most
     ``PATCH_MAX_COLUMNS`` (few input channels per tap): a loop over
     blocks of output rows, each one product of the block's output gradient and its
-    input patches (every tap's window side by side, ``PATCH_BLOCK_BYTES`` at most,
-    written tap by tap in a loop: a 3x3 conv's gradient compiled 0.60 -> 0.34 s), summed.
+    input patches (every tap's window side by side, ``PATCH_BLOCK_BYTES`` at most), summed.
     A per-tap product with few channels on both sides runs far below the CPU's speed
     (a 7x7 3 -> 64 convolution at 320x736: 0.7 s against 0.09 s; 3x3 64 -> 64: 0.7 against
     0.4 s), and all patches at once would be the input times the taps in memory."""
@@ -375,19 +371,15 @@ def _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dil
     row_bytes = batch * out_w * kh * kw * in_channels * x.dtype.itemsize
     rows = max([r for r in range(1, out_h + 1) if out_h % r == 0 and r * row_bytes <= PATCH_BLOCK_BYTES] or [1])
     span = strides[0] * (rows - 1) + dilation[0] * (kh - 1) + 1  # the padded input rows one block reads
-    taps = jnp.asarray([(i * dilation[0], j * dilation[1]) for i in range(kh) for j in range(kw)], jnp.int32)
 
     def add_block(index, total):
         inputs = jax.lax.dynamic_slice_in_dim(padded, index * rows * strides[0], span, axis=1)
         grads = jax.lax.dynamic_slice_in_dim(out_grad, index * rows, rows, axis=1).reshape(-1, out_channels)
-
-        def put_tap(tap, patches):
-            window = _strided_window(inputs, taps[tap, 0], taps[tap, 1], (rows, out_w), strides)
-            starts = [jnp.asarray(start, jnp.int32) for start in (0, 0, 0, tap, 0)]
-            return jax.lax.dynamic_update_slice(patches, window[:, :, :, None], starts)
-
-        patches = jnp.zeros((batch, rows, out_w, kh * kw, in_channels), x.dtype)
-        patches = jax.lax.fori_loop(0, kh * kw, put_tap, patches).reshape(-1, kh * kw * in_channels)
+        windows = [
+            _strided_window(inputs, i * dilation[0], j * dilation[1], (rows, out_w), strides)
+            for i in range(kh) for j in range(kw)
+        ]
+        patches = jnp.concatenate(windows, axis=-1).reshape(-1, kh * kw * in_channels)
         return total + jax.lax.dot_general(grads, patches, (((0,), (0,)), ((), ())), preferred_element_type=accumulate)
 
     total = jax.lax.fori_loop(0, out_h // rows, add_block, jnp.zeros((out_channels, kh * kw * in_channels), accumulate))
