@@ -92,13 +92,18 @@ def lookup_disparity_axis(geometry: jax.Array, disp: jax.Array, radius: int) -> 
     (B, D, H, W, C) volume: the C channels at ``disp + d`` for d in -radius..radius,
     linearly, zeros outside. disp (B, H, W) -> (B, H, W, C, 2r+1)."""
     length = geometry.shape[1]
-    x0 = jnp.floor(disp)
-    weight = (disp - x0)[..., None, None]
     offsets = jnp.arange(-radius, radius + 2, dtype=jnp.int32)[:, None, None]
-    index = x0.astype(jnp.int32)[:, None] + offsets  # (B, 2r+2, H, W)
+    index = jnp.floor(disp).astype(jnp.int32)[:, None] + offsets  # (B, 2r+2, H, W)
     inside = (index >= 0) & (index < length)
     values = jnp.take_along_axis(geometry, jnp.clip(index, 0, length - 1)[..., None], axis=1)
     values = jnp.moveaxis(jnp.where(inside[..., None], values, 0.0), 1, -1)  # (B, H, W, C, 2r+2)
+    return _between_taps(values, disp)
+
+
+def _between_taps(values: jax.Array, disp: jax.Array) -> jax.Array:
+    """The entries at ``floor(disp) - r .. floor(disp) + r + 1`` (last axis, 2r+2) ->
+    linearly at ``disp + d`` for d in -r..r (2r+1)."""
+    weight = (disp - jnp.floor(disp))[..., None, None]
     return values[..., :-1] * (1.0 - weight) + values[..., 1:] * weight
 
 
@@ -109,9 +114,7 @@ def lookup_pooled_disparity_axis(geometry: jax.Array, disp: jax.Array, radius: i
     is in the level's units. A map over the 2r+2 taps gathers one tap's entries at a time."""
     factor = 2**level
     length = geometry.shape[1] // factor
-    x0 = jnp.floor(disp)
-    weight = (disp - x0)[..., None, None]
-    first = x0.astype(jnp.int32) - radius
+    first = jnp.floor(disp).astype(jnp.int32) - radius
     under = jnp.arange(factor, dtype=jnp.int32)[:, None, None]
 
     def tap(offset: jax.Array) -> jax.Array:
@@ -124,7 +127,7 @@ def lookup_pooled_disparity_axis(geometry: jax.Array, disp: jax.Array, radius: i
         return jnp.where(inside[..., None], values[:, 0], 0.0)  # (B, H, W, C)
 
     values = jnp.moveaxis(jax.lax.map(tap, jnp.arange(2 * radius + 2, dtype=jnp.int32)), 0, -1)
-    return values[..., :-1] * (1.0 - weight) + values[..., 1:] * weight
+    return _between_taps(values, disp)
 
 
 def lookup_geometry(volume: CombinedGeometryVolume, disp: jax.Array, radius: int) -> jax.Array:
