@@ -271,11 +271,13 @@ def test_kernel_gradient_auto_is_taps_on_cpu_where_preferred():
 
 def _convolutions_by_kernel_gradient(jaxpr, counts=None) -> dict[str, int]:
     """In a jaxpr: per-tap ``custom_vjp`` convolutions ("taps", as a forward pass holds
-    them), other convolutions ("xla"), and of those XLA's kernel gradients
-    ("xla_kernel_gradients": the input convolved with its batch and channel axes swapped)."""
+    them: a ``custom_vjp`` of one convolution), other convolutions ("xla"), and of those
+    XLA's kernel gradients ("xla_kernel_gradients": the input convolved with its batch and
+    channel axes swapped). Other ``custom_vjp`` calls (a Winograd forward) are searched."""
     counts = {"taps": 0, "xla": 0, "xla_kernel_gradients": 0} if counts is None else counts
     for eqn in jaxpr.eqns:
-        if eqn.primitive.name.startswith("custom_vjp"):
+        primal = eqn.params.get("call_jaxpr")
+        if eqn.primitive.name.startswith("custom_vjp") and [e.primitive.name for e in primal.jaxpr.eqns] == ["conv_general_dilated"]:
             counts["taps"] += 1
             continue
         if eqn.primitive.name == "conv_general_dilated":

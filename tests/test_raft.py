@@ -281,3 +281,69 @@ def test_conv_kernel_gradient_by_taps_is_the_convolutions_gradient(
     np.testing.assert_allclose(np.asarray(kernel_grad_xla), expected, atol=2e-6 * scale)
     np.testing.assert_array_equal(np.asarray(y_taps), np.asarray(y_xla))
     np.testing.assert_array_equal(np.asarray(x_grad_taps), np.asarray(x_grad_xla))
+
+
+@pytest.mark.parametrize(
+    "batch, height, width, in_channels, out_channels",
+    [(1, 8, 12, 128, 64), (2, 7, 9, 160, 96)],  # odd sizes: a tile row and column beyond the edge, cropped
+)
+def test_cpu_gate_conv_is_winograd_forward_and_xla_differentiated(batch, height, width, in_channels, out_channels):
+    """Where nothing differentiates it, a wide 3x3 same conv on CPU is Winograd's F(2x2,
+    3x3) (``layers.winograd_applies``): no XLA convolution in it, and within float32
+    rounding of a float64 direct conv, as XLA's own is. Differentiated, it is XLA's
+    conv, outputs and gradients the same as with Winograd off."""
+    from selective_jax.parts import layers
+
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal((batch, height, width, in_channels))
+    weight = rng.standard_normal((3, 3, in_channels, out_channels)) / np.sqrt(9 * in_channels)
+    bias = rng.standard_normal(out_channels)
+    padded = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    expected = bias + sum(np.einsum("nhwc,co->nhwo", padded[:, i:i + height, j:j + width], weight[i, j])
+                          for i, j in np.ndindex(3, 3))
+    inputs = tuple(jnp.asarray(a, jnp.float32) for a in (x, weight, bias))
+    same = ((1, 1), (1, 1))
+
+    def convolve(x, w, b):
+        return layers.conv2d(x, w, (1, 1), same, bias=b)
+
+    on_cpu = jax.default_backend() == "cpu"
+    assert layers.winograd_applies(inputs[0], inputs[1], (1, 1), same, (1, 1)) is on_cpu
+    assert ("convolution" not in jax.jit(convolve).lower(*inputs).as_text()) is on_cpu
+    winograd = jax.jit(convolve)(*inputs)
+    with layers.winograd_convolutions(False):
+        direct_forward = jax.jit(lambda *a: convolve(*a))  # a fresh function: jit reuses a trace
+        assert "convolution" in direct_forward.lower(*inputs).as_text()
+        direct = direct_forward(*inputs)
+        out_grad = jnp.asarray(rng.standard_normal(expected.shape), jnp.float32)
+        direct_grads = jax.vjp(convolve, *inputs)[1](out_grad)
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(np.asarray(direct), expected, atol=2e-6 * scale)
+    np.testing.assert_allclose(np.asarray(winograd), expected, atol=2e-6 * scale)
+    y, vjp = jax.vjp(convolve, *inputs)
+    np.testing.assert_array_equal(np.asarray(y), np.asarray(direct))
+    for got, want in zip(vjp(out_grad), direct_grads):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
+@pytest.mark.parametrize(
+    "change",
+    ["stride", "padding", "narrow", "bfloat16", "large"],
+)
+def test_other_convs_stay_xlas(monkeypatch, change):
+    from selective_jax.parts import layers
+
+    x, weight = jnp.zeros((1, 8, 8, 128)), jnp.zeros((3, 3, 128, 64))
+    strides, padding = (1, 1), ((1, 1), (1, 1))
+    assert layers.winograd_applies(x, weight, strides, padding, (1, 1)) is (jax.default_backend() == "cpu")
+    if change == "stride":
+        strides = (2, 2)
+    elif change == "padding":
+        padding = ((0, 0), (0, 0))
+    elif change == "narrow":
+        x, weight = jnp.zeros((1, 8, 8, 64)), jnp.zeros((3, 3, 64, 64))
+    elif change == "bfloat16":
+        x, weight = x.astype(jnp.bfloat16), weight.astype(jnp.bfloat16)
+    else:
+        monkeypatch.setattr(layers, "WINOGRAD_MAX_INPUT_BYTES", x.nbytes - 1)
+    assert not layers.winograd_applies(x, weight, strides, padding, (1, 1))

@@ -26,7 +26,6 @@ import jax.numpy as jnp
 from selective_jax.parts.layers import (
     NORM_EPS,
     Dtype,
-    blocked_where_not_differentiated,
     conv,
     conv2d,
     conv3d,
@@ -35,6 +34,7 @@ from selective_jax.parts.layers import (
     large_map_rows,
     map_rows,
     resize_nearest,
+    where_not_differentiated,
 )
 
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU()'s default negative slope
@@ -134,7 +134,7 @@ class ConvTranspose(nn.Module):
         if large_map_rows(jax.ShapeDtypeStruct(interleaved, x.dtype)) is None:
             y = stacked(x, kernel)
         else:
-            y = blocked_where_not_differentiated(stacked, in_place)(x, kernel)
+            y = where_not_differentiated(stacked, in_place)(x, kernel)
         y = y.reshape(batch, *(m * s for m in per_phase), channels)
         if self.use_bias:
             y = y + self.param("bias", nn.initializers.zeros, (channels,), jnp.float32).astype(self.dtype)

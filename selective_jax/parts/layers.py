@@ -18,6 +18,7 @@ from typing import Any, Iterator, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Dtype = Any
 
@@ -32,6 +33,9 @@ PATCH_BLOCK_BYTES = 4 * 2**20  # the input patches one step of that form builds
 IN_PLACE_MIN_BYTES = 128 * 2**20  # the maps from which same-shape convs, map_rows and norms go by blocks of rows
 IN_PLACE_BLOCK_BYTES = 32 * 2**20  # the rows of such a map one step takes
 _PREFER_TAPS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=False)
+WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one
+WINOGRAD_MAX_INPUT_BYTES = 64 * 2**20  # its transformed input takes four times its input
+_WINOGRAD = contextvars.ContextVar("winograd_convolutions", default=True)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 
 
@@ -157,7 +161,8 @@ def conv2d(
     (i, j), the product of the output gradient and the input window that tap meets,
     summed over batch and space: the same products summed in another order, accumulated
     in at least float32. ``bias`` (out,), if given, is added to the output. A large
-    same-shape conv runs in place (:func:`_conv2d_in_place`)."""
+    same-shape conv runs in place (:func:`_conv2d_in_place`); where nothing
+    differentiates it, a CPU gate conv is a Winograd one (:func:`winograd_applies`)."""
     strides, dilation = tuple(strides), tuple(dilation)
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
     kernel_gradient = resolve_kernel_gradient(kernel_gradient)
@@ -165,9 +170,11 @@ def conv2d(
         _conv2d_whole, strides=strides, padding=padding, dilation=dilation, kernel_gradient=kernel_gradient
     )
     rows = _in_place_conv_rows(x, kernel, strides, padding, dilation)
-    if rows is None:
-        return whole(x, kernel, bias)
-    return blocked_where_not_differentiated(whole, functools.partial(_conv2d_in_place, padding=padding, rows=rows))(x, kernel, bias)
+    if rows is not None:
+        return where_not_differentiated(whole, functools.partial(_conv2d_in_place, padding=padding, rows=rows))(x, kernel, bias)
+    if winograd_applies(x, kernel, strides, padding, dilation):
+        return where_not_differentiated(whole, _winograd_conv2d)(x, kernel, bias)
+    return whole(x, kernel, bias)
 
 
 def _lax_conv2d(x, kernel, strides, padding, dilation):
@@ -185,12 +192,13 @@ def _conv2d_whole(x, kernel, bias, strides, padding, dilation, kernel_gradient):
     return y if bias is None else map_rows(jnp.add, y, bias.reshape(1, 1, 1, -1))
 
 
-def blocked_where_not_differentiated(whole, blocked):
-    """``blocked`` (a loop over blocks of rows computing what ``whole`` does, in less
-    memory) where nothing differentiates it, else ``whole``, forward and backward: a
-    differentiated ``whole`` keeps its inputs for the backward pass anyway, so the loop
-    would save nothing, and a loop's own reverse pass would keep every step's carry."""
-    function = jax.custom_vjp(blocked)
+def where_not_differentiated(whole, other):
+    """``other`` (computing what ``whole`` does, in less memory or time) where nothing
+    differentiates it, else ``whole``, forward and backward: a differentiated ``whole``
+    keeps its inputs for the backward pass anyway, so a loop over blocks would save no
+    memory, and a loop's own reverse pass would keep every step's carry; and the
+    training step keeps its convolutions' tested gradients (:func:`winograd_applies`)."""
+    function = jax.custom_vjp(other)
     function.defvjp(lambda *args: jax.vjp(whole, *args), lambda vjp, grad: vjp(grad))
     return function
 
@@ -245,7 +253,7 @@ def map_rows(function, first: jax.Array, *others: jax.Array) -> jax.Array:
 
         return jax.lax.fori_loop(0, first.shape[1] // rows, block, first)
 
-    return blocked_where_not_differentiated(function, blocked)(first, *others)
+    return where_not_differentiated(function, blocked)(first, *others)
 
 
 def _in_place_conv_rows(x, kernel, strides, padding, dilation) -> int | None:
@@ -389,6 +397,92 @@ def _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dil
 _conv2d_tap_gradient.defvjp(_conv2d_tap_gradient_fwd, _conv2d_tap_gradient_bwd)
 
 
+@contextlib.contextmanager
+def winograd_convolutions(enabled: bool = True) -> Iterator[None]:
+    """Whether convolutions traced inside may be Winograd ones (:func:`winograd_applies`;
+    on by default): off, every 2D convolution is XLA's, as for an ONNX file, whose runtime
+    has its own. A trace-time setting: enter it around the tracing."""
+    token = _WINOGRAD.set(enabled)
+    try:
+        yield
+    finally:
+        _WINOGRAD.reset(token)
+
+
+def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
+    """Whether :func:`conv2d` computes a conv as Winograd's F(2x2, 3x3)
+    (:func:`_winograd_3x3`) where nothing differentiates it: on CPU, in float32, a
+    stride-1 undilated 3x3 conv padded by 1 with at least ``WINOGRAD_MIN_CHANNELS``
+    (in, out) and an input of concrete sizes within ``WINOGRAD_MAX_INPUT_BYTES`` (the
+    recurrent cells' gate convs, not the full-resolution maps). XLA:CPU's convolutions
+    and its batched matrix products run at about the same 80-100 GFLOP/s on the 2-core
+    VMs, and Winograd's form takes 16 products for each 2x2 outputs where the direct one
+    takes 36. Differentiated (the training step), the conv stays XLA's: there Winograd's
+    forward and input gradient gained little and took more memory. cuDNN chooses its
+    own algorithms, Winograd's among them: GPUs and TPUs keep XLA's."""
+    if not _WINOGRAD.get() or jax.default_backend() != "cpu":
+        return False
+    shapes = (*x.shape, *kernel.shape)
+    if not all(isinstance(size, int) for size in shapes) or x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
+        return False
+    return (
+        kernel.shape[:2] == (3, 3) and tuple(strides) == (1, 1) and tuple(dilation) == (1, 1)
+        and tuple(padding) == ((1, 1), (1, 1))
+        and kernel.shape[2] >= WINOGRAD_MIN_CHANNELS[0] and kernel.shape[3] >= WINOGRAD_MIN_CHANNELS[1]
+        and math.prod(x.shape) * 4 <= WINOGRAD_MAX_INPUT_BYTES
+    )
+
+
+# Winograd's minimal filtering F(2, 3) (Lavin & Gray, "Fast Algorithms for Convolutional
+# Neural Networks", 2016): output = A^T [(G g) * (B^T d)] for an input tile d of 4 and a
+# filter g of 3; in 2D, A^T [(G g G^T) * (B^T d B)] A per 4x4 tile, its 2x2 outputs.
+_WINOGRAD_INPUT = np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]])  # B^T
+_WINOGRAD_KERNEL = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float32)  # G
+_WINOGRAD_OUTPUT = np.array([[1, 1, 1, 0], [0, 1, -1, -1]])  # A^T
+
+
+def _combine(coefficients, terms):
+    """``sum(c * t)`` over the nonzero coefficients, each +-1: additions only."""
+    total = None
+    for coefficient, term in zip(coefficients, terms):
+        if coefficient:
+            term = term if coefficient > 0 else -term
+            total = term if total is None else total + term
+    return total
+
+
+def _winograd_3x3(x, kernel):
+    """The stride-1 3x3 conv padded by 1, as Winograd's F(2x2, 3x3): the input cut into
+    4x4 tiles two pixels apart (an odd size padded by one more row or column, cropped
+    after), each transformed by B^T . B (additions), 16 batched matrix products over the
+    channels with the transformed kernel G . G^T, and each product's 2x2 outputs by
+    A^T . A (additions). The same sums as the direct conv in another order: float32
+    rounding apart (about 1e-6 of the output's scale)."""
+    batch, height, width, channels = x.shape
+    tiles_h, tiles_w = -(-height // 2), -(-width // 2)
+    padded = jnp.pad(x, ((0, 0), (1, 2 * tiles_h - height + 1), (1, 2 * tiles_w - width + 1), (0, 0)))
+    rows = [jax.lax.slice_in_dim(padded, r, r + 2 * tiles_h - 1, 2, axis=1) for r in range(4)]
+    transformed = []
+    for row_coefficients in _WINOGRAD_INPUT:
+        row = _combine(row_coefficients, rows)
+        columns = [jax.lax.slice_in_dim(row, c, c + 2 * tiles_w - 1, 2, axis=2) for c in range(4)]
+        transformed += [_combine(column_coefficients, columns) for column_coefficients in _WINOGRAD_INPUT]
+    transformed = jnp.stack(transformed).reshape(16, batch * tiles_h * tiles_w, channels)
+    kernel_tiles = jnp.einsum("ia,jb,abco->ijco", _WINOGRAD_KERNEL, _WINOGRAD_KERNEL, kernel).reshape(16, channels, -1)
+    products = jnp.einsum("tpc,tco->tpo", transformed, kernel_tiles).reshape(4, 4, batch, tiles_h, tiles_w, -1)
+    outputs = []
+    for row_coefficients in _WINOGRAD_OUTPUT:
+        row = [_combine(row_coefficients, products[:, j]) for j in range(4)]
+        outputs.append(jnp.stack([_combine(column_coefficients, row) for column_coefficients in _WINOGRAD_OUTPUT], axis=3))
+    out = jnp.stack(outputs, axis=2).reshape(batch, 2 * tiles_h, 2 * tiles_w, -1)
+    return out[:, :height, :width]
+
+
+def _winograd_conv2d(x, kernel, bias):
+    y = _winograd_3x3(x, kernel)
+    return y if bias is None else y + bias
+
+
 def resolve_conv3d_lowering(lowering: str) -> str:
     """``"auto"``: ``"conv2d"`` on CPU, where XLA's 3D convolution is slower than 2D ones
     over the depth taps (2.4x on an IGEV hourglass volume) and at full Middlebury size asks
@@ -433,7 +527,7 @@ def conv3d(
         and all(2 * p + 1 == k for p, k in zip(padding, kernel.shape[:3]))
     )
     if same_shape and per_block < out_depth and per_block >= depth_pad and is_large_map(x):
-        return blocked_where_not_differentiated(
+        return where_not_differentiated(
             whole, functools.partial(_conv3d_in_place, padding=padding, per_block=per_block)
         )(x, kernel)
     return whole(x, kernel)
@@ -586,7 +680,7 @@ def instance_norm(x: jax.Array, eps: float = NORM_EPS, relu: bool = False) -> ja
     rows = large_map_rows(x)
     if rows is None:
         return normalize(x, *moments(x))
-    return map_rows(normalize, x, *blocked_where_not_differentiated(moments, functools.partial(_moments_by_rows, rows=rows))(x))
+    return map_rows(normalize, x, *where_not_differentiated(moments, functools.partial(_moments_by_rows, rows=rows))(x))
 
 
 def _moments_by_rows(x: jax.Array, rows: int) -> tuple[jax.Array, jax.Array]:
