@@ -308,21 +308,23 @@ def test_cpu_gate_conv_is_winograd_forward_and_xla_differentiated(batch, height,
         return layers.conv2d(x, w, (1, 1), same, bias=b)
 
     on_cpu = jax.default_backend() == "cpu"
-    assert layers.winograd_applies(inputs[0], inputs[1], (1, 1), same, (1, 1)) is on_cpu
-    assert ("convolution" not in jax.jit(convolve).lower(*inputs).as_text()) is on_cpu
-    winograd = jax.jit(convolve)(*inputs)
-    with layers.winograd_convolutions(False):
+    assert not layers.winograd_applies(inputs[0], inputs[1], (1, 1), same, (1, 1))  # outside the iterations
+    with layers.winograd_convolutions():
+        assert layers.winograd_applies(inputs[0], inputs[1], (1, 1), same, (1, 1)) is on_cpu
+        assert ("convolution" not in jax.jit(convolve).lower(*inputs).as_text()) is on_cpu
+        winograd = jax.jit(lambda *a: convolve(*a))(*inputs)
+        y, vjp = jax.vjp(convolve, *inputs)
+        grads = vjp(out_grad := jnp.asarray(rng.standard_normal(expected.shape), jnp.float32))
+    with layers.winograd_convolutions(False), layers.winograd_convolutions():  # off holds inside
         direct_forward = jax.jit(lambda *a: convolve(*a))  # a fresh function: jit reuses a trace
         assert "convolution" in direct_forward.lower(*inputs).as_text()
         direct = direct_forward(*inputs)
-        out_grad = jnp.asarray(rng.standard_normal(expected.shape), jnp.float32)
         direct_grads = jax.vjp(convolve, *inputs)[1](out_grad)
     scale = np.abs(expected).max()
     np.testing.assert_allclose(np.asarray(direct), expected, atol=2e-6 * scale)
     np.testing.assert_allclose(np.asarray(winograd), expected, atol=2e-6 * scale)
-    y, vjp = jax.vjp(convolve, *inputs)
     np.testing.assert_array_equal(np.asarray(y), np.asarray(direct))
-    for got, want in zip(vjp(out_grad), direct_grads):
+    for got, want in zip(grads, direct_grads):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
@@ -335,7 +337,6 @@ def test_other_convs_stay_xlas(monkeypatch, change):
 
     x, weight = jnp.zeros((1, 8, 8, 128)), jnp.zeros((3, 3, 128, 64))
     strides, padding = (1, 1), ((1, 1), (1, 1))
-    assert layers.winograd_applies(x, weight, strides, padding, (1, 1)) is (jax.default_backend() == "cpu")
     if change == "stride":
         strides = (2, 2)
     elif change == "padding":
@@ -346,4 +347,7 @@ def test_other_convs_stay_xlas(monkeypatch, change):
         x, weight = x.astype(jnp.bfloat16), weight.astype(jnp.bfloat16)
     else:
         monkeypatch.setattr(layers, "WINOGRAD_MAX_INPUT_BYTES", x.nbytes - 1)
-    assert not layers.winograd_applies(x, weight, strides, padding, (1, 1))
+    with layers.winograd_convolutions():
+        assert layers.winograd_applies(jnp.zeros((1, 8, 8, 128)), jnp.zeros((3, 3, 128, 64)), (1, 1), ((1, 1), (1, 1)),
+                                       (1, 1)) is (jax.default_backend() == "cpu" and change != "large")
+        assert not layers.winograd_applies(x, weight, strides, padding, (1, 1))

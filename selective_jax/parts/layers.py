@@ -35,7 +35,7 @@ IN_PLACE_BLOCK_BYTES = 32 * 2**20  # the rows of such a map one step takes
 _PREFER_TAPS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=False)
 WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one
 WINOGRAD_MAX_INPUT_BYTES = 64 * 2**20  # its transformed input takes four times its input
-_WINOGRAD = contextvars.ContextVar("winograd_convolutions", default=True)
+_WINOGRAD = contextvars.ContextVar("winograd_convolutions", default=None)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 
 
@@ -162,7 +162,8 @@ def conv2d(
     summed over batch and space: the same products summed in another order, accumulated
     in at least float32. ``bias`` (out,), if given, is added to the output. A large
     same-shape conv runs in place (:func:`_conv2d_in_place`); where nothing
-    differentiates it, a CPU gate conv is a Winograd one (:func:`winograd_applies`)."""
+    differentiates it, a CPU gate conv in the refinement iterations is a Winograd one
+    (:func:`winograd_applies`)."""
     strides, dilation = tuple(strides), tuple(dilation)
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
     kernel_gradient = resolve_kernel_gradient(kernel_gradient)
@@ -399,10 +400,13 @@ _conv2d_tap_gradient.defvjp(_conv2d_tap_gradient_fwd, _conv2d_tap_gradient_bwd)
 
 @contextlib.contextmanager
 def winograd_convolutions(enabled: bool = True) -> Iterator[None]:
-    """Whether convolutions traced inside may be Winograd ones (:func:`winograd_applies`;
-    on by default): off, every 2D convolution is XLA's, as for an ONNX file, whose runtime
-    has its own. A trace-time setting: enter it around the tracing."""
-    token = _WINOGRAD.set(enabled)
+    """Whether convolutions traced inside may be Winograd ones (:func:`winograd_applies`).
+    The refinement iterations enter it (``refinement.py``: their convolutions run once per
+    iteration; an encoder's run once, at sizes where Winograd's transformed input would
+    add to the peak memory of a full-resolution forward). Off, it holds inside: every 2D
+    convolution is then XLA's, as for an ONNX file, whose runtime has its own. A
+    trace-time setting: enter it around the tracing."""
+    token = _WINOGRAD.set(enabled and _WINOGRAD.get() is not False)
     try:
         yield
     finally:
@@ -411,10 +415,11 @@ def winograd_convolutions(enabled: bool = True) -> Iterator[None]:
 
 def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
     """Whether :func:`conv2d` computes a conv as Winograd's F(2x2, 3x3)
-    (:func:`_winograd_3x3`) where nothing differentiates it: on CPU, in float32, a
+    (:func:`_winograd_3x3`) where nothing differentiates it: inside
+    :func:`winograd_convolutions` (the refinement iterations), on CPU, in float32, a
     stride-1 undilated 3x3 conv padded by 1 with at least ``WINOGRAD_MIN_CHANNELS``
     (in, out) and an input of concrete sizes within ``WINOGRAD_MAX_INPUT_BYTES`` (the
-    recurrent cells' gate convs, not the full-resolution maps). XLA:CPU's convolutions
+    recurrent cells' gate convs, not a full-resolution forward's finest levels). XLA:CPU's convolutions
     and its batched matrix products run at about the same 80-100 GFLOP/s on the 2-core
     VMs, and Winograd's form takes 16 products for each 2x2 outputs where the direct one
     takes 36. Differentiated (the training step), the conv stays XLA's: there Winograd's

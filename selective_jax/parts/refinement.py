@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from selective_jax.parts.context import RecurrentContext
-from selective_jax.parts.layers import Dtype, prefer_tap_kernel_gradients
+from selective_jax.parts.layers import Dtype, prefer_tap_kernel_gradients, winograd_convolutions
 from selective_jax.parts.update import MultiLevelUpdateBlock, UpdateBlockSpec
 
 
@@ -84,7 +84,7 @@ class _FunctionalScan:
         if self.remat:
             body = jax.checkpoint(body, prevent_cse=self.unroll)
         length = last.shape[0]
-        with prefer_tap_kernel_gradients(not self.unroll):
+        with prefer_tap_kernel_gradients(not self.unroll), winograd_convolutions():
             carry, outputs = jax.lax.scan(body, carry, last, unroll=length if self.unroll else 1)
         if first is not None:
             outputs = jax.tree_util.tree_map(lambda x, xs: jnp.concatenate([x[None], xs]), first, outputs)
@@ -124,7 +124,7 @@ def refinement_scan(config, iters: int) -> Callable[..., Callable]:
         scanned = scan(*args, **kwargs)
 
         def run(carry, context, volume):
-            with prefer_tap_kernel_gradients(not config.unroll_iterations):
+            with prefer_tap_kernel_gradients(not config.unroll_iterations), winograd_convolutions():
                 return scanned(carry, context, volume, last_iteration_flags(iters))
 
         return run
