@@ -197,8 +197,8 @@ def where_not_differentiated(whole, other):
     """``other`` (computing what ``whole`` does, in less memory or time) where nothing
     differentiates it, else ``whole``, forward and backward: a differentiated ``whole``
     keeps its inputs for the backward pass anyway, so a loop over blocks would save no
-    memory, and a loop's own reverse pass would keep every step's carry; and the
-    training step keeps its convolutions' tested gradients (:func:`winograd_applies`)."""
+    memory, and a loop's own reverse pass would keep every step's carry (a Winograd conv:
+    :func:`winograd_applies`)."""
     function = jax.custom_vjp(other)
     function.defvjp(lambda *args: jax.vjp(whole, *args), lambda vjp, grad: vjp(grad))
     return function
@@ -419,10 +419,10 @@ def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
     :func:`winograd_convolutions` (the refinement iterations), on CPU, in float32, a
     stride-1 undilated 3x3 conv padded by 1 with at least ``WINOGRAD_MIN_CHANNELS``
     (in, out) and an input of concrete sizes within ``WINOGRAD_MAX_INPUT_BYTES`` (the
-    recurrent cells' gate convs, not a full-resolution forward's finest levels). XLA:CPU's convolutions
-    and its batched matrix products run at about the same 80-100 GFLOP/s on the 2-core
-    VMs, and Winograd's form takes 16 products for each 2x2 outputs where the direct one
-    takes 36. Differentiated (the training step), the conv stays XLA's: there Winograd's
+    recurrent cells' gate convs, not a full-resolution forward's finest levels).
+    XLA:CPU's convolutions and its batched matrix products run at about the same
+    80-100 GFLOP/s on the 2-core VMs, and Winograd's form takes 16 products for each 2x2
+    outputs where the direct one takes 36. Differentiated (the training step), the conv stays XLA's: there Winograd's
     forward and input gradient gained little and took more memory. cuDNN chooses its
     own algorithms, Winograd's among them: GPUs and TPUs keep XLA's."""
     if not _WINOGRAD.get() or jax.default_backend() != "cpu":
