@@ -213,12 +213,19 @@ def after(x: jax.Array, dependency: jax.Array) -> jax.Array:
     return x + zero
 
 
+def has_concrete_sizes(x: jax.Array) -> bool:
+    """``x``'s sizes are integers, not jax.export's symbolic ones (which compare with no limit)."""
+    return all(isinstance(size, int) for size in x.shape)
+
+
+def _nbytes(x: jax.Array) -> int:
+    return math.prod(x.shape) * jnp.dtype(x.dtype).itemsize
+
+
 def is_large_map(x: jax.Array) -> bool:
-    """``x`` takes at least ``IN_PLACE_MIN_BYTES`` and its sizes are concrete (not
-    jax.export's symbolic ones)."""
-    if not all(isinstance(size, int) for size in x.shape):
-        return False
-    return math.prod(x.shape) * jnp.dtype(x.dtype).itemsize >= IN_PLACE_MIN_BYTES
+    """``x`` takes at least ``IN_PLACE_MIN_BYTES`` and its sizes are concrete
+    (:func:`has_concrete_sizes`)."""
+    return has_concrete_sizes(x) and _nbytes(x) >= IN_PLACE_MIN_BYTES
 
 
 def large_map_rows(x: jax.Array, least: int = 1) -> int | None:
@@ -226,7 +233,7 @@ def large_map_rows(x: jax.Array, least: int = 1) -> int | None:
     their number and at least ``least``, taking at most ``IN_PLACE_BLOCK_BYTES``; else None."""
     if not is_large_map(x):
         return None
-    nbytes = math.prod(x.shape) * jnp.dtype(x.dtype).itemsize
+    nbytes = _nbytes(x)
     rows, row_bytes = x.shape[1], nbytes // x.shape[1]
     fits = [r for r in range(least, rows + 1) if rows % r == 0 and r * row_bytes <= IN_PLACE_BLOCK_BYTES]
     return max(fits) if fits else None
@@ -427,14 +434,13 @@ def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
     own algorithms, Winograd's among them: GPUs and TPUs keep XLA's."""
     if not _WINOGRAD.get() or jax.default_backend() != "cpu":
         return False
-    shapes = (*x.shape, *kernel.shape)
-    if not all(isinstance(size, int) for size in shapes) or x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
+    if not has_concrete_sizes(x) or x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
         return False
     return (
         kernel.shape[:2] == (3, 3) and tuple(strides) == (1, 1) and tuple(dilation) == (1, 1)
         and tuple(padding) == ((1, 1), (1, 1))
         and kernel.shape[2] >= WINOGRAD_MIN_CHANNELS[0] and kernel.shape[3] >= WINOGRAD_MIN_CHANNELS[1]
-        and math.prod(x.shape) * 4 <= WINOGRAD_MAX_INPUT_BYTES
+        and _nbytes(x) <= WINOGRAD_MAX_INPUT_BYTES
     )
 
 
@@ -602,7 +608,7 @@ def _planes_per_block(x, kernel, strides, padding, out_depth: int, limit: int) -
     """The most output planes of one batch item, a divisor of ``out_depth``, whose input
     and output planes take at most ``limit`` bytes; all of them for a symbolic size
     (jax.export), which cannot be compared with the limit."""
-    if not all(isinstance(size, int) for size in x.shape):
+    if not has_concrete_sizes(x):
         return out_depth
     _, _, height, width, channels = x.shape
     out_h, out_w = [(n + 2 * p - k) // s + 1 for n, p, k, s in zip((height, width), padding[1:], kernel.shape[1:3], strides[1:])]
