@@ -116,8 +116,10 @@ def _wait_for(condition, seconds: float, running: list[subprocess.Popen], what: 
 def test_two_processes_train_as_one_with_two_devices_and_resume_after_a_kill(tmp_path, processes):
     """Same global batches (GlobalBatchSampler), so the same result to float32 rounding and
     the same printed validation EPE; process 1 killed after the first checkpoint, process 0
-    stops with a one-line error; both restarted resume to the uninterrupted run's state bit
-    for bit. (On XLA:CPU two processes give the one-process state bit for bit, so that run
+    stops: with a one-line error where it was in a collective, or terminated by JAX's
+    coordination service (SIGABRT, after --heartbeat_timeout) where it waited in one of
+    orbax's barriers, which only the heartbeats unblock; both restarted resume to the
+    uninterrupted run's state bit for bit. (On XLA:CPU two processes give the one-process state bit for bit, so that run
     is the uninterrupted reference for both claims: one two-process run less to compile.)"""
     one, two = tmp_path / "one_process", tmp_path / "two_processes"
     started = time.perf_counter()
@@ -133,9 +135,13 @@ def test_two_processes_train_as_one_with_two_devices_and_resume_after_a_kill(tmp
     noticed = time.perf_counter() - killed
     assert pair[1].wait() == -signal.SIGKILL
     _, err = processes.output("killed.0")
-    assert pair[0].returncode == 1, err[-3000:]
-    last_line = err.strip().splitlines()[-1]
-    assert last_line.startswith("error: process 0 of 2 stopped: ") and "start every process again" in last_line, err[-3000:]
+    if pair[0].returncode == -signal.SIGABRT:  # waiting in a barrier: only the heartbeats tell
+        assert "JAX distributed service detected fatal errors" in err, err[-3000:]
+    else:  # in a collective: Gloo's closed connection, our one line
+        assert pair[0].returncode == 1, err[-3000:]
+        last_line = err.strip().splitlines()[-1]
+        assert last_line.startswith("error: process 0 of 2 stopped: ") and "start every process again" in last_line, \
+            err[-3000:]
 
     restart = time.perf_counter()
     pair = processes.start_pair("restarted", two)  # while the one process may still run
