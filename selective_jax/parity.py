@@ -174,7 +174,10 @@ def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> 
     ))(params)
     ref_loss = float(arrays["train_loss"])
     rows.append(Row("train_loss", abs(float(loss) - ref_loss), LOSS_RTOL * abs(ref_loss), "train"))
-    grad_norm = float(jnp.sqrt(sum(jnp.sum(g.astype(jnp.float32) ** 2) for g in jax.tree_util.tree_leaves(grads))))
+    # On the host: op by op on the device, each leaf's shape compiled its own ops (DLNR's 645
+    # leaves: 8.5 of its parity run's 125 s).
+    grads = jax.device_get(grads)
+    grad_norm = float(np.sqrt(sum(np.sum(np.square(g, dtype=np.float64)) for g in jax.tree_util.tree_leaves(grads))))
     ref_norm = float(arrays["train_grad_norm"])
     rows.append(Row("train_grad_norm", abs(grad_norm - ref_norm), GRAD_NORM_RTOL * ref_norm, "train"))
 
