@@ -119,8 +119,9 @@ def test_two_processes_train_as_one_with_two_devices_and_resume_after_a_kill(tmp
     stops: with a one-line error where it was in a collective, or terminated by JAX's
     coordination service (SIGABRT, after --heartbeat_timeout) where it waited in one of
     orbax's barriers, which only the heartbeats unblock; both restarted resume to the
-    uninterrupted run's state bit for bit. (On XLA:CPU two processes give the one-process state bit for bit, so that run
-    is the uninterrupted reference for both claims: one two-process run less to compile.)"""
+    uninterrupted run's state bit for bit. (On XLA:CPU two processes give the one-process
+    state bit for bit, so that run is the uninterrupted reference for both claims: one
+    two-process run less to compile.)"""
     one, two = tmp_path / "one_process", tmp_path / "two_processes"
     started = time.perf_counter()
     single = processes.start("one", one, devices=2)  # beside the pair: the CPUs idle while processes wait

@@ -141,10 +141,10 @@ def resolve_kernel_gradient(kernel_gradient: str, macs: int | None = None) -> st
     kernel gradient of ``macs`` multiply-adds (None: unknown, as with symbolic sizes) at
     least its bound, ``"xla"`` otherwise. XLA:CPU computes a 2D convolution's kernel
     gradient as a convolution whose window is the whole image, at 10-70 GFLOP/s (a 3x3
-    64 -> 64 conv at 320x736: 0.7-2 s against a 0.22 s forward), and 2-16x slower again
-    inside a rolled loop, small maps too (jax-ml/jax#12868); as matrix products (one per
+    64 -> 64 conv at 320x736: 0.7-2 s against a 0.22 s forward), and 7-60x slower again
+    inside a rolled loop (jax-ml/jax#12868), small maps too; as matrix products (one per
     kernel tap, or per block of rows of input patches where a tap has few channels) it
-    runs 1.2-2x faster at training sizes and as fast inside loops, but costs 0.1-0.9 s
+    runs 1.1-3x faster at training sizes and as fast inside loops, but costs 0.1-0.9 s
     more to compile per convolution. Outside loops, below :data:`STEP_TAPS_MIN_MACS`
     (2**24) multiply-adds, either form takes a millisecond or two (a 3x3 16 -> 16 conv at
     2x8x16: 0.69 against 0.57 ms, compiled in 0.15 against 0.30 s): the tiny models of
