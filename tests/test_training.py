@@ -224,7 +224,10 @@ print(json.dumps({{"loss": out[1][0], "loss_gap": abs(out[1][0] - out[2][0]),
                   "param_gap": gap(out[1][1], out[2][1]), "stats_gap": gap(out[1][2], out[2][2]),
                   "stats_moved": gap(initial_stats, out[1][2])}}))
 """
-    stdout = _run(script, "--xla_force_host_platform_device_count=2")
+    # XLA:CPU aborts a collective that one device reaches 40 s after the other, which a
+    # float64 step on a loaded 2-core machine did; a hang still fails on _run's timeout.
+    stdout = _run(script, "--xla_force_host_platform_device_count=2 "
+                          "--xla_cpu_collective_call_terminate_timeout_seconds=600")
     return json.loads(stdout.strip().splitlines()[-1])
 
 
