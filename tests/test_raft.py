@@ -335,7 +335,7 @@ def test_cpu_gate_conv_is_winograd_forward_and_xla_differentiated(batch, height,
 def test_other_convs_stay_xlas(monkeypatch, change):
     from selective_jax.parts import layers
 
-    x, weight = jnp.zeros((1, 8, 8, 128)), jnp.zeros((3, 3, 128, 64))
+    gate = x, weight = jnp.zeros((1, 8, 8, 128)), jnp.zeros((3, 3, 128, 64))
     strides, padding = (1, 1), ((1, 1), (1, 1))
     if change == "stride":
         strides = (2, 2)
@@ -348,6 +348,6 @@ def test_other_convs_stay_xlas(monkeypatch, change):
     else:
         monkeypatch.setattr(layers, "WINOGRAD_MAX_INPUT_BYTES", x.nbytes - 1)
     with layers.winograd_convolutions():
-        assert layers.winograd_applies(jnp.zeros((1, 8, 8, 128)), jnp.zeros((3, 3, 128, 64)), (1, 1), ((1, 1), (1, 1)),
-                                       (1, 1)) is (jax.default_backend() == "cpu" and change != "large")
+        assert layers.winograd_applies(*gate, (1, 1), ((1, 1), (1, 1)), (1, 1)) is (
+            jax.default_backend() == "cpu" and change != "large")
         assert not layers.winograd_applies(x, weight, strides, padding, (1, 1))

@@ -429,8 +429,9 @@ def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
     recurrent cells' gate convs, not a full-resolution forward's finest levels).
     XLA:CPU's convolutions and its batched matrix products run at about the same
     80-100 GFLOP/s on the 2-core VMs, and Winograd's form takes 16 products for each 2x2
-    outputs where the direct one takes 36. Differentiated (the training step), the conv stays XLA's: there Winograd's
-    forward and input gradient gained little and took more memory. cuDNN chooses its
+    outputs where the direct one takes 36. Differentiated (the training step), the conv
+    stays XLA's: there Winograd's forward and input gradient gained little and took more
+    memory. cuDNN chooses its
     own algorithms, Winograd's among them: GPUs and TPUs keep XLA's."""
     if not _WINOGRAD.get() or jax.default_backend() != "cpu":
         return False

@@ -15,7 +15,8 @@ export: jax2onnx patches ``jnp.shape``, which nn.scan needs concrete).
 
 from __future__ import annotations
 
-from typing import Callable
+import contextlib
+from typing import Callable, Iterator
 
 import flax.linen as nn
 import jax
@@ -24,6 +25,14 @@ import jax.numpy as jnp
 from selective_jax.parts.context import RecurrentContext
 from selective_jax.parts.layers import Dtype, prefer_tap_kernel_gradients, winograd_convolutions
 from selective_jax.parts.update import MultiLevelUpdateBlock, UpdateBlockSpec
+
+
+@contextlib.contextmanager
+def _iteration_convolutions(unroll: bool) -> Iterator[None]:
+    """The iterations' trace-time convolution settings: per-tap kernel gradients in a
+    rolled loop, Winograd gate convolutions where nothing differentiates them."""
+    with prefer_tap_kernel_gradients(not unroll), winograd_convolutions():
+        yield
 
 
 class RefinementStep(nn.Module):
@@ -84,7 +93,7 @@ class _FunctionalScan:
         if self.remat:
             body = jax.checkpoint(body, prevent_cse=self.unroll)
         length = last.shape[0]
-        with prefer_tap_kernel_gradients(not self.unroll), winograd_convolutions():
+        with _iteration_convolutions(self.unroll):
             carry, outputs = jax.lax.scan(body, carry, last, unroll=length if self.unroll else 1)
         if first is not None:
             outputs = jax.tree_util.tree_map(lambda x, xs: jnp.concatenate([x[None], xs]), first, outputs)
@@ -124,7 +133,7 @@ def refinement_scan(config, iters: int) -> Callable[..., Callable]:
         scanned = scan(*args, **kwargs)
 
         def run(carry, context, volume):
-            with prefer_tap_kernel_gradients(not config.unroll_iterations), winograd_convolutions():
+            with _iteration_convolutions(bool(config.unroll_iterations)):
                 return scanned(carry, context, volume, last_iteration_flags(iters))
 
         return run
