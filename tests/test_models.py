@@ -264,7 +264,13 @@ def test_kernel_gradient_auto_is_taps_on_cpu_where_preferred():
         assert layers.resolve_kernel_gradient("xla") == "xla"
     with layers.prefer_tap_kernel_gradients(False):
         assert layers.resolve_kernel_gradient("auto") == "xla"
-    assert layers.resolve_kernel_gradient("taps") == "taps"
+    with layers.prefer_tap_kernel_gradients(min_macs=100):  # a training step
+        assert [layers.resolve_kernel_gradient("auto", macs) for macs in (99, 100, None)] == ["xla", on_cpu, on_cpu]
+        with layers.prefer_tap_kernel_gradients():  # a rolled loop inside it: every conv
+            assert layers.resolve_kernel_gradient("auto", 1) == on_cpu
+        with layers.prefer_tap_kernel_gradients(False):
+            assert layers.resolve_kernel_gradient("auto", 99) == "xla"
+    assert layers.resolve_kernel_gradient("taps", 1) == "taps"
     with pytest.raises(ValueError, match="kernel_gradient must be one of"):
         layers.resolve_kernel_gradient("im2col")
 
@@ -288,6 +294,21 @@ def _convolutions_by_kernel_gradient(jaxpr, counts=None) -> dict[str, int]:
                 if isinstance(sub, (ClosedJaxpr, Jaxpr)):
                     _convolutions_by_kernel_gradient(getattr(sub, "jaxpr", sub), counts)
     return counts
+
+
+@pytest.mark.parametrize("strides, padding, dilation", [
+    ((1, 1), ((1, 1), (1, 1)), (1, 1)), ((2, 2), ((1, 1), (1, 1)), (1, 1)), ((1, 2), ((0, 2), (2, 1)), (2, 1))])
+def test_a_conv_takes_per_tap_kernel_gradients_from_its_multiply_adds(strides, padding, dilation):
+    """The bound compares the kernel gradient's multiply-adds: every output pixel (of
+    XLA's own output shape) times the kernel's taps and channels."""
+    x, kernel = jnp.zeros((2, 9, 12, 4)), jnp.zeros((3, 3, 4, 5))
+    out = jax.lax.conv_general_dilated(x, kernel, strides, padding, rhs_dilation=dilation,
+                                       dimension_numbers=("NHWC", "HWIO", "NHWC")).shape
+    macs = out[0] * out[1] * out[2] * 3 * 3 * 4 * 5
+    for bound, taps in ((macs, jax.default_backend() == "cpu"), (macs + 1, False)):
+        with layers.prefer_tap_kernel_gradients(min_macs=bound):
+            jaxpr = jax.make_jaxpr(lambda x, k: layers.conv2d(x, k, strides, padding, dilation))(x, kernel)
+        assert _convolutions_by_kernel_gradient(jaxpr.jaxpr)["taps"] == taps, (bound, macs)
 
 
 @pytest.mark.parametrize("iteration_lowering", ["scan", "lax_scan"])

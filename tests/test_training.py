@@ -18,6 +18,7 @@ from selective_jax import parity
 from selective_jax.convert import convert_state_dict
 from selective_jax.errors import ConfigError
 from selective_jax.models.registry import get_model_spec
+from selective_jax.parts import layers
 from selective_jax.training import trainer as training
 from selective_jax.training.loss import sequence_loss
 from tests.test_eval import random_variables
@@ -142,14 +143,21 @@ def test_remat_and_unrolling_change_memory_not_the_gradient():
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * scale, err_msg=name)
 
 
-def test_the_training_step_takes_per_tap_kernel_gradients_on_cpu():
-    """A step is compiled once and run many times: on CPU every convolution's kernel
-    gradient in it is the per-tap one (``layers.prefer_tap_kernel_gradients``)."""
-    trainer, state = _tiny_trainer()
-    jaxpr = jax.make_jaxpr(trainer.step)(state, trainer.global_batch(_synthetic_batch(0)))
-    counts = _convolutions_by_kernel_gradient(jaxpr.jaxpr)
-    assert counts["xla"] > 0  # forward and input gradients are XLA's
-    assert (counts["xla_kernel_gradients"] == 0) is (jax.default_backend() == "cpu"), counts
+def test_the_training_step_takes_per_tap_kernel_gradients_on_cpu(monkeypatch):
+    """A step is compiled once and run many times: on CPU a convolution's kernel gradient
+    in it is the per-tap one (``layers.prefer_tap_kernel_gradients``) from
+    ``layers.STEP_TAPS_MIN_MACS`` multiply-adds; the tiny model's are all below it."""
+    def convolutions():
+        trainer, state = _tiny_trainer()  # a new jitted step: a traced one is cached
+        jaxpr = jax.make_jaxpr(trainer.step)(state, trainer.global_batch(_synthetic_batch(0)))
+        return _convolutions_by_kernel_gradient(jaxpr.jaxpr)
+
+    tiny = convolutions()
+    assert tiny["taps"] == 0 and tiny["xla_kernel_gradients"] > 0, tiny
+    monkeypatch.setattr(layers, "STEP_TAPS_MIN_MACS", 0)
+    every = convolutions()
+    assert every["xla"] > 0  # forward and input gradients are XLA's
+    assert (every["xla_kernel_gradients"] == 0) is (jax.default_backend() == "cpu"), every
 
 
 def test_non_finite_step_freezes_the_state_and_names_the_step(tmp_path):

@@ -32,7 +32,9 @@ PATCH_MAX_COLUMNS = 1024  # kernel taps x input channels up to which "taps" take
 PATCH_BLOCK_BYTES = 4 * 2**20  # the input patches one step of that form builds
 IN_PLACE_MIN_BYTES = 128 * 2**20  # the maps from which same-shape convs, map_rows and norms go by blocks of rows
 IN_PLACE_BLOCK_BYTES = 32 * 2**20  # the rows of such a map one step takes
-_PREFER_TAPS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=False)
+STEP_TAPS_MIN_MACS = 2**24  # kernel-gradient multiply-adds from which a training step's convs take "taps"
+# the bound from which "auto" takes "taps" where traced (None: nowhere)
+_TAPS_MIN_MACS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=None)
 WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one
 WINOGRAD_MAX_INPUT_BYTES = 64 * 2**20  # its transformed input takes four times its input
 _WINOGRAD = contextvars.ContextVar("winograd_convolutions", default=None)
@@ -117,33 +119,55 @@ def _kernel_and_bias(module: nn.Module, x: jax.Array) -> tuple[jax.Array, jax.Ar
 
 
 @contextlib.contextmanager
-def prefer_tap_kernel_gradients(prefer: bool = True) -> Iterator[None]:
-    """When ``prefer``, convolutions traced inside take ``kernel_gradient`` "auto" as
-    "taps" on CPU (:func:`resolve_kernel_gradient`): the training step, compiled once
-    and run many times, and the body of a rolled loop. Nested, a preference holds inside.
-    A trace-time setting: enter it inside the jitted function."""
-    token = _PREFER_TAPS.set(prefer or _PREFER_TAPS.get())
+def prefer_tap_kernel_gradients(prefer: bool = True, min_macs: int = 0) -> Iterator[None]:
+    """When ``prefer``, convolutions traced inside whose kernel gradient takes at least
+    ``min_macs`` multiply-adds take ``kernel_gradient`` "auto" as "taps" on CPU
+    (:func:`resolve_kernel_gradient`): the training step, compiled once and run many
+    times (from :data:`STEP_TAPS_MIN_MACS`), and the body of a rolled loop (every one).
+    Nested, the lower bound holds inside. A trace-time setting: enter it inside the
+    jitted function."""
+    current = _TAPS_MIN_MACS.get()
+    if prefer:
+        current = min_macs if current is None else min(current, min_macs)
+    token = _TAPS_MIN_MACS.set(current)
     try:
         yield
     finally:
-        _PREFER_TAPS.reset(token)
+        _TAPS_MIN_MACS.reset(token)
 
 
-def resolve_kernel_gradient(kernel_gradient: str) -> str:
-    """``"auto"``: ``"taps"`` on CPU inside :func:`prefer_tap_kernel_gradients`, ``"xla"``
-    otherwise. XLA:CPU computes a 2D convolution's kernel gradient as a convolution whose
-    window is the whole image, at 10-70 GFLOP/s (a 3x3 64 -> 64 conv at 320x736: 0.7-2 s
-    against a 0.22 s forward), and 7-60x slower again inside a rolled loop
-    (jax-ml/jax#12868); as matrix products (one per kernel tap, or per block of rows
-    of input patches where a tap has few channels) it runs 1.5-6x faster at training sizes
-    and as fast inside loops, but costs 0.1-0.3 s more to compile per convolution, more
-    than it saves in a run of a few steps (a test, a gradient check). cuDNN and TPUs have
-    their own kernels."""
+def resolve_kernel_gradient(kernel_gradient: str, macs: int | None = None) -> str:
+    """``"auto"``: ``"taps"`` on CPU inside :func:`prefer_tap_kernel_gradients` for a
+    kernel gradient of ``macs`` multiply-adds (None: unknown, as with symbolic sizes) at
+    least its bound, ``"xla"`` otherwise. XLA:CPU computes a 2D convolution's kernel
+    gradient as a convolution whose window is the whole image, at 10-70 GFLOP/s (a 3x3
+    64 -> 64 conv at 320x736: 0.7-2 s against a 0.22 s forward), and 7-60x slower again
+    inside a rolled loop (jax-ml/jax#12868), small maps too; as matrix products (one per
+    kernel tap, or per block of rows of input patches where a tap has few channels) it
+    runs 1.1-3x faster at training sizes and as fast inside loops, but costs 0.1-0.9 s
+    more to compile per convolution. Outside loops, below :data:`STEP_TAPS_MIN_MACS`
+    (2**24) multiply-adds, either form takes a millisecond or two (a 3x3 16 -> 16 conv at
+    2x8x16: 0.69 against 0.57 ms, compiled in 0.15 against 0.30 s): the tiny models of
+    tests, whose training step compiles in 19 instead of 35 s, and at training sizes a few
+    heads and coarse 1x1 convs. cuDNN and TPUs have their own kernels."""
     if kernel_gradient not in KERNEL_GRADIENTS:
         raise ValueError(f"kernel_gradient must be one of {KERNEL_GRADIENTS}, got {kernel_gradient!r}")
     if kernel_gradient == "auto":
-        return "taps" if jax.default_backend() == "cpu" and _PREFER_TAPS.get() else "xla"
+        least = _TAPS_MIN_MACS.get()
+        preferred = least is not None and (macs is None or macs >= least)
+        return "taps" if jax.default_backend() == "cpu" and preferred else "xla"
     return kernel_gradient
+
+
+def _kernel_gradient_macs(x, kernel, strides, padding, dilation) -> int | None:
+    """Multiply-adds of a 2D conv's kernel gradient (as of its forward); None for symbolic sizes."""
+    if not has_concrete_sizes(x):
+        return None
+    batch, height, width, _ = x.shape
+    kh, kw, cin, cout = kernel.shape
+    out = [(size + lo + hi - d * (k - 1) - 1) // s + 1
+           for size, (lo, hi), d, k, s in zip((height, width), padding, dilation, (kh, kw), strides)]
+    return batch * out[0] * out[1] * kh * kw * cin * cout
 
 
 def conv2d(
@@ -166,7 +190,7 @@ def conv2d(
     (:func:`winograd_applies`)."""
     strides, dilation = tuple(strides), tuple(dilation)
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
-    kernel_gradient = resolve_kernel_gradient(kernel_gradient)
+    kernel_gradient = resolve_kernel_gradient(kernel_gradient, _kernel_gradient_macs(x, kernel, strides, padding, dilation))
     whole = functools.partial(
         _conv2d_whole, strides=strides, padding=padding, dilation=dilation, kernel_gradient=kernel_gradient
     )

@@ -38,7 +38,7 @@ from selective_jax.data.synthetic import SyntheticStereo
 from selective_jax.errors import CheckpointError, ConfigError
 from selective_jax.inference import Forward, pad_to_multiple, unpad
 from selective_jax.models.registry import ModelSpec, get_model_spec
-from selective_jax.parts.layers import prefer_tap_kernel_gradients
+from selective_jax.parts import layers
 from selective_jax.training import workdir as workdirs
 from selective_jax.training.loss import sequence_loss
 
@@ -146,7 +146,9 @@ def train_step(
         )
         return loss, (metrics, updates.get("batch_stats", state.batch_stats))
 
-    with prefer_tap_kernel_gradients():  # a step is compiled once and run many times
+    # A step is compiled once and run many times; below the bound either form takes a
+    # millisecond or two and the per-tap one compiles longer (a tiny model's step: 35 -> 19 s).
+    with layers.prefer_tap_kernel_gradients(min_macs=layers.STEP_TAPS_MIN_MACS):
         (loss, (metrics, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     grad_norm = optax.tree.norm(grads)
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & (state.bad_step < 0)
