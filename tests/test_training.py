@@ -206,12 +206,12 @@ import json, jax, numpy as np
 from concurrent.futures import ThreadPoolExecutor
 jax.config.update("jax_enable_x64", {dtype == "float64"})
 from jax.sharding import Mesh
-from tests.test_training import _tiny_trainer, _synthetic_batch
+from tests.test_training import _convolutions_by_kernel_gradient, _tiny_trainer, _synthetic_batch
 assert jax.device_count() == 2, jax.devices()
 leaves = lambda tree: [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(tree)]
 cast = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x, {dtype!r}), tree)
 gap = lambda a, b: max([float(np.max(np.abs(x - y))) for x, y in zip(a, b)] or [0.0])
-runs = {{}}
+runs, forms = {{}}, {{}}
 for n in (1, 2):
     trainer, state = _tiny_trainer({train_iters}, model={model!r}, dtype={dtype!r}, mesh=Mesh(np.asarray(jax.devices()[:n]), ("data",)))
     state = state.replace(params=cast(state.params), batch_stats=cast(state.batch_stats),
@@ -220,7 +220,9 @@ for n in (1, 2):
     state = trainer.replicate(state)
     batch = trainer.global_batch(_synthetic_batch(3, batch_size=2))
     assert len(batch["left"].sharding.device_set) == n
-    runs[n] = (trainer.step.lower(state, batch), state, batch)
+    traced = trainer.step.trace(state, batch)
+    forms[n] = _convolutions_by_kernel_gradient(traced.jaxpr.jaxpr)
+    runs[n] = (traced.lower(), state, batch)
 with ThreadPoolExecutor(2) as pool:
     compiled = dict(zip(runs, pool.map(lambda n: runs[n][0].compile(), runs)))
 out = {{}}
@@ -230,13 +232,16 @@ for n, (_, state, batch) in runs.items():
     out[n] = (float(metrics["loss"]), leaves(state.params), leaves(state.batch_stats))
 print(json.dumps({{"loss": out[1][0], "loss_gap": abs(out[1][0] - out[2][0]),
                   "param_gap": gap(out[1][1], out[2][1]), "stats_gap": gap(out[1][2], out[2][2]),
-                  "stats_moved": gap(initial_stats, out[1][2])}}))
+                  "stats_moved": gap(initial_stats, out[1][2]), "kernel_gradients": forms}}))
 """
-    # XLA:CPU aborts a collective that one device reaches 40 s after the other, which a
-    # float64 step on a loaded 2-core machine did; a hang still fails on _run's timeout.
-    stdout = _run(script, "--xla_force_host_platform_device_count=2 "
-                          "--xla_cpu_collective_call_terminate_timeout_seconds=600")
-    return json.loads(stdout.strip().splitlines()[-1])
+    stdout = _run(script, "--xla_force_host_platform_device_count=2")
+    gaps = json.loads(stdout.strip().splitlines()[-1])
+    # The tiny model's kernel gradients are all under the bound: XLA's on one device, the
+    # per-tap ones on two (``training.step_taps_min_macs``).
+    one, two = gaps.pop("kernel_gradients").values()
+    assert one["taps"] == 0 and one["xla_kernel_gradients"] > 0, one
+    assert two["taps"] > 0 and two["xla_kernel_gradients"] == 0, two
+    return gaps
 
 
 def test_one_step_on_two_devices_equals_one_device():

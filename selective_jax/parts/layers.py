@@ -32,7 +32,7 @@ PATCH_MAX_COLUMNS = 1024  # kernel taps x input channels up to which "taps" take
 PATCH_BLOCK_BYTES = 4 * 2**20  # the input patches one step of that form builds
 IN_PLACE_MIN_BYTES = 128 * 2**20  # the maps from which same-shape convs, map_rows and norms go by blocks of rows
 IN_PLACE_BLOCK_BYTES = 32 * 2**20  # the rows of such a map one step takes
-STEP_TAPS_MIN_MACS = 2**24  # kernel-gradient multiply-adds from which a training step's convs take "taps"
+STEP_TAPS_MIN_MACS = 2**24  # kernel-gradient multiply-adds from which a one-device training step's convs take "taps"
 # the bound from which "auto" takes "taps" where traced (None: nowhere)
 _TAPS_MIN_MACS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=None)
 WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one

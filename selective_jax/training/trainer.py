@@ -128,8 +128,13 @@ def train_step(
     train_iters: int,
     schedule: optax.Schedule,
     max_disp: float = 192.0,
+    taps_min_macs: int = 0,
 ) -> tuple[TrainState, dict[str, jax.Array]]:
-    """One optimizer step on the official sequence loss. Pure; jit it once."""
+    """One optimizer step on the official sequence loss. Pure; jit it once.
+
+    ``taps_min_macs``: on CPU, the convolutions whose kernel gradient takes at least this
+    many multiply-adds compute it as matrix products (``layers.prefer_tap_kernel_gradients``;
+    :func:`step_taps_min_macs`)."""
 
     def loss_fn(params):
         out, updates = state.apply_fn(
@@ -146,9 +151,7 @@ def train_step(
         )
         return loss, (metrics, updates.get("batch_stats", state.batch_stats))
 
-    # A step is compiled once and run many times; below the bound either form takes a
-    # millisecond or two and the per-tap one compiles longer (a tiny model's step: 35 -> 19 s).
-    with layers.prefer_tap_kernel_gradients(min_macs=layers.STEP_TAPS_MIN_MACS):
+    with layers.prefer_tap_kernel_gradients(min_macs=taps_min_macs):  # compiled once, run many times
         (loss, (metrics, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     grad_norm = optax.tree.norm(grads)
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & (state.bad_step < 0)
@@ -160,6 +163,17 @@ def train_step(
     )
     metrics = dict(metrics, loss=loss, grad_norm=grad_norm, learning_rate=schedule(state.step))
     return new_state, metrics
+
+
+def step_taps_min_macs(n_devices: int) -> int:
+    """The kernel-gradient bound of :func:`train_step` on ``n_devices``: on one device
+    ``layers.STEP_TAPS_MIN_MACS`` (below it either form takes a millisecond or two and the
+    per-tap one compiles longer: a tiny model's step 35 -> 19 s); on several, every
+    convolution (0). With XLA's kernel gradients under the bound, a float64 Selective-IGEV
+    step on two fake CPU devices deadlocked twice in clean-clone CI runs, the two devices
+    waiting at different collectives (a collective permute and an all-reduce) for 600 s;
+    with the per-tap ones everywhere it has not."""
+    return layers.STEP_TAPS_MIN_MACS if n_devices == 1 else 0
 
 
 def training_model_config(model_config: Any) -> Any:
@@ -189,7 +203,8 @@ class Trainer:
         self.replicated = NamedSharding(self.mesh, P())
         self.data_sharding = NamedSharding(self.mesh, P("data"))
         step = functools.partial(
-            train_step, train_iters=self.train_iters, schedule=self.schedule, max_disp=self.max_disp
+            train_step, train_iters=self.train_iters, schedule=self.schedule, max_disp=self.max_disp,
+            taps_min_macs=step_taps_min_macs(self.mesh.devices.size),
         )
         self.step = jax.jit(
             step,
