@@ -24,6 +24,7 @@ from selective_jax.parts.correlation import lookup_row
 from selective_jax.parts.geometry import lookup_disparity_axis
 from selective_jax.parts.layers import CONV3D_LOWERINGS, conv, conv3d
 from selective_jax.parts.mobilenet import FEATURE_GROUPS, DepthwiseConv3x3
+from tests.test_eval import random_variables
 
 FIXTURE = Path(__file__).parent / "fixtures" / "selective_igev.json"
 SELECTIVE_IGEV = get_model_spec("selective_igev")
@@ -271,6 +272,45 @@ def test_transposed_conv_matches_pytorch_semantics(lowering):
     kernel = to_flax_layout(weight.astype(np.float32), transposed_conv=True)
     y = layer.apply({"params": {"kernel": kernel}}, jnp.asarray(np.moveaxis(x, 1, -1), jnp.float32))
     np.testing.assert_allclose(np.moveaxis(np.asarray(y), -1, 1), expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("features", [9, 20])  # one convolution, one per phase (ONE_CONVOLUTION_MAX_FEATURES)
+@pytest.mark.parametrize("kernel_size, stride, padding", [(4, 2, 1), (3, 1, 1), (6, 2, 2), (5, 3, 1), (2, 2, 0)])
+def test_transposed_conv_2d_matches_pytorch_semantics(features, kernel_size, stride, padding):
+    """Against a direct scatter-add of ConvTranspose2d with a PyTorch-layout (in, out,
+    k, k) weight, loaded through the converter; narrow outputs take one convolution over
+    all phases, wider ones one per phase."""
+    rng = np.random.default_rng(1)
+    weight = rng.standard_normal((5, features, kernel_size, kernel_size))
+    x = rng.standard_normal((2, 5, 3, 4))  # (N, C_in, H, W)
+    out = np.zeros((2, features, 2 * stride + kernel_size, 3 * stride + kernel_size))
+    for h, w in np.ndindex(3, 4):
+        out[:, :, stride * h:stride * h + kernel_size, stride * w:stride * w + kernel_size] += np.einsum(
+            "ni,iohw->nohw", x[:, :, h, w], weight
+        )
+    expected = out[:, :, padding:out.shape[2] - padding, padding:out.shape[3] - padding]
+    layer = ConvTranspose(features, kernel_size, stride, padding, use_bias=False)
+    kernel = to_flax_layout(weight.astype(np.float32), transposed_conv=True)
+    y = layer.apply({"params": {"kernel": kernel}}, jnp.asarray(np.moveaxis(x, 1, -1), jnp.float32))
+    np.testing.assert_allclose(np.moveaxis(np.asarray(y), -1, 1), expected, atol=1e-5)
+
+
+def test_unrolled_iterations_upsample_one_by_one_as_the_batched_ones():
+    """Unrolled (the CPU training step) each iteration is upsampled alone, rolled all in
+    one batch: the same predictions."""
+    spec = SELECTIVE_IGEV
+    arch = {"hidden_dims": (16, 16, 16), "n_gru_layers": 1, "corr_radius": 2, "max_disp": 32}
+    rng = np.random.default_rng(2)
+    left, right = (jnp.asarray(rng.uniform(0, 255, (1, 32, 64, 3)), jnp.float32) for _ in range(2))
+    predictions = {}
+    for unroll in (True, False):
+        config = spec.config(**arch, unroll_iterations=unroll)
+        model = spec.build(config)
+        variables = random_variables(config, model="selective_igev")
+        forward = jax.jit(lambda v, model=model: model.apply(v, left, right, iters=3)["disp_preds"])
+        predictions[unroll] = np.asarray(forward(variables))
+    assert predictions[True].shape == (3, 1, 32, 64) and np.ptp(predictions[True]) > 0
+    np.testing.assert_allclose(predictions[True], predictions[False], rtol=1e-5, atol=1e-5)
 
 
 def test_batch_norm_3d_trains_like_pytorch():

@@ -169,14 +169,19 @@ class IGEVStereo(nn.Module):
 
         if test_mode:
             return upsample(disp, mask_feat, stem_2x)
-        # All iterations in one batch: (iters, B, ...) -> (iters * B, ...).
         disps, mask_feats = per_iteration
-        disp_preds = upsample(
-            disps.reshape(iters * batch, height, width),
-            mask_feats.reshape(iters * batch, height, width, block.mask_channels),
-            jnp.tile(stem_2x, (iters, 1, 1, 1)),
-        )
+        if cfg.unroll_iterations:
+            # Unrolled iterations (the CPU training step) upsample one by one: XLA:CPU's
+            # convolutions run a batch of these maps 2-3x slower per map than one map.
+            disp_preds = jnp.stack([upsample(d, m, stem_2x) for d, m in zip(disps, mask_feats)])
+        else:
+            # All iterations in one batch: (iters, B, ...) -> (iters * B, ...).
+            disp_preds = upsample(
+                disps.reshape(iters * batch, height, width),
+                mask_feats.reshape(iters * batch, height, width, block.mask_channels),
+                jnp.tile(stem_2x, (iters, 1, 1, 1)),
+            ).reshape(iters, batch, *image1.shape[1:3])
         return {
-            "disp_preds": disp_preds.reshape(iters, batch, *disp_preds.shape[1:]),
+            "disp_preds": disp_preds,
             "init_disp": context_upsample(init_disp, init_weights, FEATURE_FACTOR),
         }

@@ -37,6 +37,10 @@ from selective_jax.parts.layers import (
     where_not_differentiated,
 )
 
+# A 2D transposed conv of at most this many output channels is one convolution with its
+# phases as output channels (IGEV's 9-channel upsampling weights: 4 -> 16 times 9 taps
+# x channels, each of those at 4-12 GFLOP/s on XLA:CPU against 24-48 for the 36 wide one).
+ONE_CONVOLUTION_MAX_FEATURES = 16
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU()'s default negative slope
 BN_MOMENTUM = 0.1  # PyTorch's: running = (1 - momentum) * running + momentum * batch
 NORMS = ("batch", "instance", "none")
@@ -131,7 +135,25 @@ class ConvTranspose(nn.Module):
 
             return jax.lax.fori_loop(0, len(phases), write, jnp.zeros(interleaved, x.dtype))
 
-        if large_map_rows(jax.ShapeDtypeStruct(interleaved, x.dtype)) is None:
+        def one_convolution(x, kernel):
+            # Every phase from one window that covers all of theirs, each phase's taps
+            # placed in it (zeros elsewhere), the phases side by side as output channels.
+            low = min(offset)
+            size = max(o + t for o, t in zip(offset, taps)) - low
+            phase_kernels = []
+            for phase in phases:
+                sub_kernel = kernel[tuple(slice(first_tap[r], None, s) for r in phase)]
+                place = [(offset[r] - low, size - offset[r] + low - taps[r]) for r in phase]
+                phase_kernels.append(jnp.pad(sub_kernel, [*place, (0, 0), (0, 0)]))
+            window = tuple(slice(pad_lo + low, pad_lo + low + m + size - 1) for m in per_phase)
+            y = conv2d(x[(slice(None), *window)], jnp.concatenate(phase_kernels, axis=-1))
+            y = y.reshape(batch, *per_phase, *(s,) * nd, channels)  # phases in product order
+            return y.transpose([0] + [a for d in range(nd) for a in (1 + d, 1 + nd + d)] + [1 + 2 * nd])
+
+        large = large_map_rows(jax.ShapeDtypeStruct(interleaved, x.dtype)) is not None
+        if nd == 2 and channels <= ONE_CONVOLUTION_MAX_FEATURES and not large:
+            y = one_convolution(x, kernel)
+        elif not large:
             y = stacked(x, kernel)
         else:
             y = where_not_differentiated(stacked, in_place)(x, kernel)
