@@ -38,8 +38,9 @@ from selective_jax.parts.layers import (
 )
 
 # A 2D transposed conv of at most this many output channels is one convolution with its
-# phases as output channels (IGEV's 9-channel upsampling weights: 4 -> 16 times 9 taps
-# x channels, each of those at 4-12 GFLOP/s on XLA:CPU against 24-48 for the 36 wide one).
+# phases as output channels: IGEV's 9-channel upsampling weights take one 3x3 conv to 36
+# channels instead of four 2x2 ones to 9, 2.25x the products but on XLA:CPU a 5x faster
+# forward and 2x faster gradients (8x160x368, 64 -> 9); at 32 outputs the phases win.
 ONE_CONVOLUTION_MAX_FEATURES = 16
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU()'s default negative slope
 BN_MOMENTUM = 0.1  # PyTorch's: running = (1 - momentum) * running + momentum * batch
@@ -58,7 +59,9 @@ class ConvTranspose(nn.Module):
     output pixels ``stride * m + r``), each with the taps of the kernel that meet
     input pixels, interleaved: the same sums as the dilated form without multiplying
     the inserted zeros, and without input-dilated convolutions, which XLA:CPU runs
-    on a slow path.
+    on a slow path. A 2D one with few outputs (``ONE_CONVOLUTION_MAX_FEATURES``) is
+    one convolution over a window that covers every phase's, the phases as output
+    channels (zeros where a phase has no tap): the same sums.
 
     ``conv3d_lowering`` (3D only): how each phase's 3D convolution is computed
     (:func:`~selective_jax.parts.layers.conv3d`).
