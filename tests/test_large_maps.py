@@ -200,11 +200,12 @@ def test_encoders_by_rows_keep_two_full_resolution_maps():
 def test_transposed_conv_in_place_is_its_stacked_phases(monkeypatch, shape):
     """A large transposed conv writes its output phases into one buffer by a loop: the
     phases' stacked and interleaved values, and their gradients."""
-    from selective_jax.parts.conv_blocks import ConvTranspose
+    from selective_jax.parts import conv_blocks
 
+    monkeypatch.setattr(conv_blocks, "ONE_CONVOLUTION_MAX_FEATURES", 0)  # small: the phases, stacked
     rng = np.random.default_rng(7)
     x = jnp.asarray(rng.standard_normal(shape), jnp.float32)
-    module = ConvTranspose(4, ndim=len(shape) - 2)
+    module = conv_blocks.ConvTranspose(4, ndim=len(shape) - 2)
     variables = module.init(jax.random.PRNGKey(0), x)
 
     def run():

@@ -237,10 +237,10 @@ print(json.dumps({{"loss": out[1][0], "loss_gap": abs(out[1][0] - out[2][0]),
     stdout = _run(script, "--xla_force_host_platform_device_count=2")
     gaps = json.loads(stdout.strip().splitlines()[-1])
     # The tiny model's kernel gradients are all under the bound: XLA's on one device, the
-    # per-tap ones on two (``training.step_taps_min_macs``).
+    # per-tap ones (matrix products, no convolution) on two (``training.step_taps_min_macs``).
     one, two = gaps.pop("kernel_gradients").values()
-    assert one["taps"] == 0 and one["xla_kernel_gradients"] > 0, one
-    assert two["taps"] > 0 and two["xla_kernel_gradients"] == 0, two
+    assert one["xla_kernel_gradients"] > 0, one
+    assert two["xla"] > 0 and two["xla_kernel_gradients"] == 0, two
     return gaps
 
 
