@@ -170,9 +170,9 @@ def step_taps_min_macs(n_devices: int) -> int:
     ``layers.STEP_TAPS_MIN_MACS`` (below it either form takes a millisecond or two and the
     per-tap one compiles longer: a tiny model's step 35 -> 19 s); on several, every
     convolution (0). With XLA's kernel gradients under the bound, a float64 Selective-IGEV
-    step on two fake CPU devices deadlocked twice in clean-clone CI runs, the two devices
-    waiting at different collectives (a collective permute and an all-reduce) for 600 s;
-    with the per-tap ones everywhere it has not."""
+    step on two fake CPU devices hung in two of two clean-clone CI runs (the second time
+    the two devices waited at different collectives, a collective permute and an
+    all-reduce, for 600 s); with the per-tap ones everywhere it has not."""
     return layers.STEP_TAPS_MIN_MACS if n_devices == 1 else 0
 
 
