@@ -105,12 +105,15 @@ class ConvTranspose(nn.Module):
         x = jnp.pad(x, [(0, 0), *pads, (0, 0)])
         phases = list(itertools.product(range(s), repeat=nd))
 
+        def phase_kernel(phase, kernel):
+            return kernel[tuple(slice(first_tap[r], None, s) for r in phase)]
+
         def phase_output(phase, x, kernel):
             window = tuple(
                 slice(pad_lo + offset[r], pad_lo + offset[r] + m + taps[r] - 1)
                 for r, m in zip(phase, per_phase)
             )
-            sub_kernel = kernel[tuple(slice(first_tap[r], None, s) for r in phase)]
+            sub_kernel = phase_kernel(phase, kernel)
             if nd == 3:
                 return conv3d(x[(slice(None), *window)], sub_kernel, (1,) * 3, (0,) * 3, self.conv3d_lowering)
             return conv2d(x[(slice(None), *window)], sub_kernel)
@@ -145,9 +148,8 @@ class ConvTranspose(nn.Module):
             size = max(o + t for o, t in zip(offset, taps)) - low
             phase_kernels = []
             for phase in phases:
-                sub_kernel = kernel[tuple(slice(first_tap[r], None, s) for r in phase)]
                 place = [(offset[r] - low, size - offset[r] + low - taps[r]) for r in phase]
-                phase_kernels.append(jnp.pad(sub_kernel, [*place, (0, 0), (0, 0)]))
+                phase_kernels.append(jnp.pad(phase_kernel(phase, kernel), [*place, (0, 0), (0, 0)]))
             window = tuple(slice(pad_lo + low, pad_lo + low + m + size - 1) for m in per_phase)
             y = conv2d(x[(slice(None), *window)], jnp.concatenate(phase_kernels, axis=-1))
             y = y.reshape(batch, *per_phase, *(s,) * nd, channels)  # phases in product order
