@@ -6,10 +6,20 @@ tiny programs (the same model's forward in the evaluation and the prediction com
 killed run and its resumption in two processes), and on a 2-core CPU compiling dominates.
 The environment variables reach the tests' subprocesses too. Numerics are unchanged: a
 cache hit is the same compiled program.
+
+XLA compiles without LLVM's optimisations (``jax_disable_most_optimizations``): most tests
+compile tiny programs that run for a fraction of their compile (a clean-clone suite run:
+2749 against 3368 s of test time). The programs that run long enough to pay for the
+optimisations (the full-architecture parity runs, the smoke training) compile inside
+``optimized_compilation()``. Values differ between the two by float32 rounding only: every
+test passes either way.
 """
 
+import contextlib
 import os
 import tempfile
+
+import pytest
 
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="selective-jax-xla-cache-"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
@@ -17,6 +27,27 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # Two test processes share one machine (pytest-xdist, pyproject.toml): on a GPU neither may
 # take three quarters of its memory up front.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+
+
+@contextlib.contextmanager
+def _optimized_compilation():
+    import jax  # not at the top: jax reads the environment above when it is first imported
+
+    # Read at each compile (not part of jit's cache key; part of the persistent cache's).
+    previous = jax.config.values["jax_disable_most_optimizations"]
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", previous)
+
+
+@pytest.fixture(scope="session")
+def optimized_compilation():
+    """A context manager: what compiles inside it, compiles with XLA's optimisations."""
+    return _optimized_compilation
+
 
 # The longest files first: xdist hands whole files to its two workers in this order, so that
 # the short ones fill in at the end instead of one long file running alone.

@@ -36,8 +36,9 @@ def fixture():
 
 
 @pytest.fixture(scope="module")
-def rows(fixture):
-    return parity.run_parity(fixture)
+def rows(fixture, optimized_compilation):
+    with optimized_compilation():
+        return parity.run_parity(fixture)
 
 
 def test_dlnr_passes_every_parity_row(rows):

@@ -37,8 +37,9 @@ def igev_fixture():
 
 
 @pytest.fixture(scope="module")
-def parity_rows(igev_fixture):
-    return parity.run_parity(igev_fixture)
+def parity_rows(igev_fixture, optimized_compilation):
+    with optimized_compilation():
+        return parity.run_parity(igev_fixture)
 
 
 @pytest.fixture(scope="module")

@@ -39,9 +39,10 @@ IGEV_NEVER_APPLIED = 16
 
 
 @pytest.fixture(scope="module", params=BASELINES)
-def baseline(request):
+def baseline(request, optimized_compilation):
     fixture = parity.Fixture.load(FIXTURES / f"{request.param}.json")
-    return fixture, parity.run_parity(fixture)
+    with optimized_compilation():
+        return fixture, parity.run_parity(fixture)
 
 
 def test_baselines_pass_every_parity_row(baseline):

@@ -36,8 +36,9 @@ def raft_fixture():
 
 
 @pytest.fixture(scope="module")
-def parity_rows(raft_fixture):
-    return parity.run_parity(raft_fixture)
+def parity_rows(raft_fixture, optimized_compilation):
+    with optimized_compilation():
+        return parity.run_parity(raft_fixture)
 
 
 def test_every_parity_row_passes(parity_rows):

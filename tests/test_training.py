@@ -316,14 +316,15 @@ np.savez(WORKDIR / "params.npz", *[np.asarray(x) for x in jax.tree_util.tree_lea
     assert summary["steps"] == 6
 
 
-def test_smoke_config_halves_the_validation_error(tmp_path):
+def test_smoke_config_halves_the_validation_error(tmp_path, optimized_compilation):
     """The embedded default (``python train.py``: its network, data, batch and validation)
-    learns: held-out EPE at least halves, here in 60 of its 150 steps (6.57 -> 2.58 px
-    measured) with one checkpoint; the steps were most of this test's time."""
+    learns: held-out EPE at least halves, here in 40 of its 150 steps (6.57 -> 2.58 px
+    measured; 2.39 in 60) with one checkpoint; the steps are most of this test's time."""
     config = smoke.get_config()
-    config.num_steps = config.checkpoint_every = 60
-    summary = training.train_and_evaluate(config, tmp_path / "smoke")
-    assert summary["steps"] == 60
+    config.num_steps = config.checkpoint_every = 40
+    with optimized_compilation():
+        summary = training.train_and_evaluate(config, tmp_path / "smoke")
+    assert summary["steps"] == 40
     assert summary["epe_after"] <= 0.5 * summary["epe_before"], summary
     assert json.loads((tmp_path / "smoke" / "config.json").read_text())["model"] == "selective_raft"
 

@@ -103,15 +103,28 @@ class ModelSpec:
         return _variable_shapes(self.family, config)
 
     def init(self, config, seed: int = 0) -> dict:
-        """Fresh variables, seeded (compiled: initialising op by op is slow)."""
+        """Fresh variables, seeded (compiled: initialising op by op is slow).
+
+        On CPU the program compiles without LLVM's optimisations: it runs once, and each
+        parameter's random draw is a loop of its own (Selective-IGEV's 166), which XLA:CPU
+        otherwise takes 76 s to compile (26 s so, and 1 s to run instead of 0.2). The
+        values are the optimised program's to float32 rounding (a few ulps of the
+        truncated normals), the same from run to run.
+        """
         model = self.build(config)
         image = jnp.zeros(_init_image_shape(self.family, config), jnp.float32)
-        return jax.jit(lambda rng: model.init(rng, image, image, iters=1, test_mode=True))(jax.random.PRNGKey(seed))
+        options = _CPU_FAST_COMPILE if jax.default_backend() == "cpu" else None
+        init = jax.jit(lambda rng: model.init(rng, image, image, iters=1, test_mode=True), compiler_options=options)
+        return init(jax.random.PRNGKey(seed))
 
     def count_parameters(self, config=None) -> int:
         """Trainable parameters of the Flax model."""
         shapes = self.variable_shapes(config if config is not None else self.config())
         return sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(shapes["params"]))
+
+
+# XLA:CPU's debug options for a program compiled to run once.
+_CPU_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def _init_image_shape(family: Family, config) -> tuple[int, int, int, int]:
