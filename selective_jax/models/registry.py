@@ -109,13 +109,16 @@ class ModelSpec:
         parameter's random draw is a loop of its own (Selective-IGEV's 166), which XLA:CPU
         otherwise takes 76 s to compile (26 s so, and 1 s to run instead of 0.2). The
         values are the optimised program's to float32 rounding (a few ulps of the
-        truncated normals), the same from run to run.
+        truncated normals), the same from run to run. Inside a trace (``jax.eval_shape``) it
+        is a nested jit, which takes no compiler options.
         """
         model = self.build(config)
         image = jnp.zeros(_init_image_shape(self.family, config), jnp.float32)
-        options = _CPU_FAST_COMPILE if jax.default_backend() == "cpu" else None
+        rng = jax.random.PRNGKey(seed)
+        top_level = not isinstance(rng, jax.core.Tracer)
+        options = _CPU_FAST_COMPILE if top_level and jax.default_backend() == "cpu" else None
         init = jax.jit(lambda rng: model.init(rng, image, image, iters=1, test_mode=True), compiler_options=options)
-        return init(jax.random.PRNGKey(seed))
+        return init(rng)
 
     def count_parameters(self, config=None) -> int:
         """Trainable parameters of the Flax model."""
