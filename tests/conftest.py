@@ -8,11 +8,12 @@ The environment variables reach the tests' subprocesses too. Numerics are unchan
 cache hit is the same compiled program.
 
 XLA compiles without LLVM's optimisations (``jax_disable_most_optimizations``): most tests
-compile tiny programs that run for a fraction of their compile (a clean-clone suite run:
-2749 against 3368 s of test time). The programs that run long enough to pay for the
-optimisations (the full-architecture parity runs, the smoke training) compile inside
-``optimized_compilation()``. Values differ between the two by float32 rounding only: every
-test passes either way.
+compile tiny programs that run for a fraction of their compile time (the Selective-DLNR
+train-evaluate-predict test alone: 82 -> 48 s). The programs that run long enough to pay
+for the optimisations compile inside ``optimized_compilation()``: the full-architecture
+parity runs (unoptimised, Selective-RAFT's took 152 instead of 65 s in a suite run) and
+the smoke training. Values differ between the two by float32 rounding only: the whole
+suite passes either way.
 """
 
 import contextlib
