@@ -32,10 +32,9 @@ RUN = [f"--config.num_steps={STEPS}", "--config.checkpoint_every=2", "--config.l
        "--config.data.num_pairs=40", "--config.data.crop_size=32,64", "--config.validation.num_pairs=2",
        "--config.validation.height=32", "--config.validation.width=64",
        "--config.arch.corr_radius=2", "--config.arch.n_gru_layers=1", "--config.arch.corr_levels=1"]
-# XLA:CPU compiles these programs about 2-3x faster without LLVM's optimisations (a tiny
-# Selective-IGEV training step: 127 -> 61 s), and a tiny model's steps run about 1.5x
-# longer; every run a test compares uses the same flags, so they execute the same code.
-FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# The processes compile without LLVM's optimisations, as the whole suite does
+# (``tests/conftest.py``, inherited through the environment): every run a test compares
+# compiles alike.
 RUN_TIMEOUT = 300  # seconds for one run: a hang fails this test, not the suite
 DEATH_NOTICED = 60  # seconds the survivor may take to stop once the other process is killed
 EPE_LINE = re.compile(r"validation EPE before training .*?(?=; workdir)")
@@ -51,7 +50,7 @@ class Processes:
         logs.mkdir()
 
     def start(self, name: str, workdir: Path, *flags: str, devices: int = 1) -> subprocess.Popen:
-        xla_flags = FAST_COMPILE + (f" --xla_force_host_platform_device_count={devices}" if devices > 1 else "")
+        xla_flags = f"--xla_force_host_platform_device_count={devices}" if devices > 1 else ""
         with open(self.logs / f"{name}.out", "w") as out, open(self.logs / f"{name}.err", "w") as err:
             process = subprocess.Popen([sys.executable, "train.py", "--workdir", str(workdir), *RUN, *flags],
                                        cwd=ROOT, env=dict(os.environ, XLA_FLAGS=xla_flags), stdout=out, stderr=err)

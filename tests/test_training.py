@@ -23,7 +23,6 @@ from selective_jax.training import trainer as training
 from selective_jax.training.loss import sequence_loss
 from tests.test_eval import random_variables
 from tests.test_models import _convolutions_by_kernel_gradient
-from tests.test_multihost import FAST_COMPILE
 
 SELECTIVE_RAFT = get_model_spec("selective_raft")
 
@@ -184,11 +183,11 @@ def test_non_finite_step_freezes_the_state_and_names_the_step(tmp_path):
 
 
 def _run(script: str, extra_xla_flags: str = "") -> str:
-    """Run ``script`` in a fresh Python process, compiling without LLVM's optimisations
-    (``FAST_COMPILE``: the runs a test compares all compile so). It inherits the session's
-    persistent compilation cache (``tests/conftest.py``): the runs below compile the same
-    programs."""
-    env = dict(os.environ, XLA_FLAGS=f"{FAST_COMPILE} {extra_xla_flags}".strip())
+    """Run ``script`` in a fresh Python process. It inherits the session's settings
+    (``tests/conftest.py``): compiling without LLVM's optimisations, so the runs a test
+    compares all compile alike, and the persistent compilation cache, so the runs below
+    compile the same programs once."""
+    env = dict(os.environ, XLA_FLAGS=extra_xla_flags)
     result = subprocess.run(
         [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
     )
