@@ -44,7 +44,7 @@ batch_arrays = {"left": left, "right": np.roll(left, -8, axis=2),
                 "disp": np.full(left.shape[:3], 8.0, np.float32), "valid": np.ones(left.shape[:3], np.float32)}
 global_batch = trainer.global_batch(batch_arrays)
 start = time.perf_counter()
-compiled = trainer.step.lower(state, global_batch).compile()
+compiled = trainer.compile_step(state, global_batch)  # as train.py compiles it
 compile_s = time.perf_counter() - start
 memory = compiled.memory_analysis()
 planned_gib = (memory.temp_size_in_bytes + memory.argument_size_in_bytes + memory.output_size_in_bytes

@@ -195,7 +195,7 @@ def run_port(name: str, row: str, height: int, width: int, iters: int, repeats: 
         state = trainer.replicate(trainer_lib.create_train_state(trainer.model, variables, trainer_lib.make_optimizer(schedule)))
         batch = trainer.global_batch({"left": left, "right": right, "disp": np.full(left.shape[:3], 8.0, np.float32),
                                       "valid": np.ones(left.shape[:3], np.float32)})
-        step = trainer.step.lower(state, batch).compile()
+        step = trainer.compile_step(state, batch)  # as train.py compiles it
         compile_s = time.perf_counter() - start
         times = []
         for _ in range(repeats + 1):

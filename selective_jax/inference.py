@@ -169,9 +169,10 @@ def _load_workdir(path: Path, model: str | None, run_config: Any) -> tuple[Model
 
 def release_freed_host_memory() -> None:
     """Return the C heap's free memory to the operating system (glibc's ``malloc_trim``;
-    nothing elsewhere). XLA:CPU's compiler frees 0.2-0.3 GiB it keeps in the heap, beside
-    which a full-resolution forward's buffers are allocated anew: trimmed, the run's peak
-    resident memory is that much lower."""
+    nothing elsewhere). XLA:CPU's compiler frees memory it keeps in the heap (0.2-0.3 GiB
+    for a full-resolution forward, 2.4 GiB for Selective-IGEV's unrolled training step),
+    beside which the program's buffers are allocated anew: trimmed after compiling, the
+    run's peak resident memory is that much lower."""
     try:
         trim = ctypes.CDLL("libc.so.6").malloc_trim
     except (OSError, AttributeError):

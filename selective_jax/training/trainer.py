@@ -36,7 +36,7 @@ from selective_jax.data.pipeline import make_train_iterator
 from selective_jax.data.readers import build_dataset
 from selective_jax.data.synthetic import SyntheticStereo
 from selective_jax.errors import CheckpointError, ConfigError
-from selective_jax.inference import Forward, pad_to_multiple, unpad
+from selective_jax.inference import Forward, pad_to_multiple, release_freed_host_memory, unpad
 from selective_jax.models.registry import ModelSpec, get_model_spec
 from selective_jax.parts import layers
 from selective_jax.training import workdir as workdirs
@@ -212,6 +212,16 @@ class Trainer:
             out_shardings=(self.replicated, self.replicated),
             donate_argnums=0,
         )
+
+    def compile_step(self, state: TrainState, batch: Mapping[str, jax.Array]):
+        """The step compiled for ``state`` and ``batch`` (their shapes and shardings), with the
+        compiler's freed memory then returned to the system
+        (:func:`~selective_jax.inference.release_freed_host_memory`): compiling
+        Selective-IGEV's 22-iteration CPU step leaves 2.4 GiB free in the C heap, on top of
+        which the step's 15.4 GiB of buffers would otherwise be placed."""
+        compiled = self.step.lower(state, batch).compile()
+        release_freed_host_memory()
+        return compiled
 
     def replicate(self, tree):
         return jax.device_put(tree, self.replicated)
@@ -442,8 +452,12 @@ def train_and_evaluate(config, workdir: str | Path, until_step: int | None = Non
     stop = config.num_steps if until_step is None else min(until_step, config.num_steps)
     progress = tqdm.tqdm(range(start, stop), initial=start, total=config.num_steps,
                          disable=not is_main, dynamic_ncols=True)
+    compiled_step = None
     for step in progress:
-        state, metrics = trainer.step(state, trainer.global_batch(next(iterator)))
+        batch = trainer.global_batch(next(iterator))
+        if compiled_step is None:
+            compiled_step = trainer.compile_step(state, batch)
+        state, metrics = compiled_step(state, batch)
         history.append(metrics)
         done = step + 1
         last = done == stop
