@@ -33,6 +33,7 @@ import numpy as np
 from selective_jax.convert import load_checkpoint
 from selective_jax.errors import CheckpointError, ConfigError, UserError
 from selective_jax.models.registry import ModelSpec, get_model_spec
+from selective_jax.parts import layers
 
 PAD_MULTIPLE = 32  # the official evaluation and demo pad to multiples of 32
 
@@ -196,7 +197,8 @@ class Forward:
     input dtype, for the iteration counts ``iters`` (one count, or a sweep).
 
     Inputs are images in [0, 255] whose size is a multiple of ``multiple``; the weights
-    are an argument, so changing them (training's validation) compiles nothing new.
+    are an argument, so changing them (training's validation) compiles nothing new. On
+    CPU the convolutions are Eigen's (:func:`~selective_jax.parts.layers.forward_compiler_options`).
     In a sweep, a final refinement (DLNR) applies to the largest count only, as a
     test-mode forward of that count; the smaller counts are the unrefined iterations.
     """
@@ -262,7 +264,8 @@ class Forward:
         """Compile for images of ``shape`` (B, H, W, 3) and ``dtype``, timing it."""
         image = jax.ShapeDtypeStruct(tuple(shape), dtype)
         start = time.perf_counter()
-        self._compiled[self._key(shape, dtype)] = jax.jit(self._apply).lower(variables, image, image).compile()
+        lowered = jax.jit(self._apply).lower(variables, image, image)
+        self._compiled[self._key(shape, dtype)] = lowered.compile(compiler_options=layers.forward_compiler_options())
         self.compile_seconds["x".join(map(str, shape[1:3]))] = time.perf_counter() - start
         release_freed_host_memory()
 

@@ -281,6 +281,18 @@ def test_sweep_forward_pads_crops_and_matches_separate_runs():
                                separate[2], atol=1e-3)
 
 
+def test_the_forward_compiles_its_convolutions_to_eigen_not_ynnpack_on_cpu():
+    spec = get_model_spec("selective_raft")
+    variables = spec.init(TINY_RAFT)
+    forward = Forward(spec, TINY_RAFT, 2)
+    forward.compile(variables, (1, 64, 96, 3))
+    image = jax.ShapeDtypeStruct((1, 64, 96, 3), np.uint8)
+    default = jax.jit(forward._apply).lower(variables, image, image).compile().as_text()
+    chosen = next(iter(forward._compiled.values())).as_text()
+    assert "ynn_fusion" in default  # XLA:CPU's default: the convolutions are YNNPACK fusions
+    assert "ynn_fusion" not in chosen and " convolution(" in chosen
+
+
 # ---------------------------------------------------------------------- end to end
 
 

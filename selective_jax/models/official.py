@@ -18,6 +18,7 @@ import numpy as np
 
 from selective_jax.errors import ConfigError
 from selective_jax.models.config import compute_dtype
+from selective_jax.parts import layers
 from selective_jax.parts.normalization_refinement import NormalizationRefinement
 from selective_jax.parts.refinement import normalize_image
 from selective_jax.training.loss import sequence_loss
@@ -239,17 +240,14 @@ def _level_arrays(inter: Mapping[str, Any]) -> dict[str, np.ndarray]:
 
 
 def _jit_forward(fn: Callable) -> Callable:
-    """``jax.jit`` for a parity forward (op-by-op dispatch is slow).
-
-    On CPU it compiles with XLA's Eigen convolutions instead of its default YNNPACK
-    kernels, whose float32 accumulation is less accurate (a 3x3, 128-channel conv of
-    values ~50: max error 1.6e-4 against 2.5e-4; PyTorch's CPU kernels 0.7e-4). The
-    fixture's 2e-4 tolerance on the tanh hidden states, whose pre-activations reach
-    ~400, needs it (RAFT-Stereo's 1/16 hidden state: 1.5e-4 this way, 1.9e-4 op by op).
-    This chooses arithmetic only: ``--float64`` is the exactness check.
+    """``jax.jit`` for a parity forward (op-by-op dispatch is slow), compiled as
+    :class:`~selective_jax.inference.Forward` compiles (:func:`layers.forward_compiler_options`:
+    on CPU, Eigen's convolutions, not YNNPACK's). The fixture's 2e-4 tolerance on the tanh
+    hidden states, whose pre-activations reach ~400, needs their accuracy (RAFT-Stereo's
+    1/16 hidden state: 1.5e-4 this way, 1.9e-4 op by op). This chooses arithmetic only:
+    ``--float64`` is the exactness check.
     """
-    options = {"xla_cpu_experimental_ynn_fusion_type": ""} if jax.default_backend() == "cpu" else None
-    return jax.jit(fn, compiler_options=options)
+    return jax.jit(fn, compiler_options=layers.forward_compiler_options())
 
 
 def _intermediates_forward(model, variables, image1, image2, iters):
