@@ -50,7 +50,8 @@ def forward_compiler_options() -> dict[str, str] | None:
     0.7e-4) and ran slower on the 2-core VMs (Selective-RAFT's forward at 384x512, 32
     iterations, 18.0 -> 15.5 s; Selective-IGEV's 14.9 -> 13.3 s; Selective-IGEV at full
     resolution 260 -> 150 s, peak 7.85 -> 6.96 GiB). Training steps keep YNNPACK: there the
-    two ran alike (Selective-IGEV, 8 iterations: 36.1 and 30.3 s against 30.7 and 32.8 s).
+    two ran alike (Selective-IGEV, 8 iterations: 36.1 and 30.3 s against 30.7 and 32.8 s),
+    and IGEV-Stereo's float32 gradient parity holds with YNNPACK's only (``parity.run_parity``).
     Other backends: None, their defaults."""
     return _EIGEN_CONVOLUTIONS if jax.default_backend() == "cpu" else None
 
