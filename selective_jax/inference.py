@@ -198,7 +198,7 @@ class Forward:
 
     Inputs are images in [0, 255] whose size is a multiple of ``multiple``; the weights
     are an argument, so changing them (training's validation) compiles nothing new. On
-    CPU the convolutions are Eigen's (:func:`~selective_jax.parts.layers.forward_compiler_options`).
+    CPU, from 384x512, the convolutions are Eigen's (:func:`~selective_jax.parts.layers.forward_compiler_options`).
     In a sweep, a final refinement (DLNR) applies to the largest count only, as a
     test-mode forward of that count; the smaller counts are the unrefined iterations.
     """
@@ -265,7 +265,8 @@ class Forward:
         image = jax.ShapeDtypeStruct(tuple(shape), dtype)
         start = time.perf_counter()
         lowered = jax.jit(self._apply).lower(variables, image, image)
-        self._compiled[self._key(shape, dtype)] = lowered.compile(compiler_options=layers.forward_compiler_options())
+        options = layers.forward_compiler_options(*shape[1:3])
+        self._compiled[self._key(shape, dtype)] = lowered.compile(compiler_options=options)
         self.compile_seconds["x".join(map(str, shape[1:3]))] = time.perf_counter() - start
         release_freed_host_memory()
 

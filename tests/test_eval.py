@@ -281,16 +281,16 @@ def test_sweep_forward_pads_crops_and_matches_separate_runs():
                                separate[2], atol=1e-3)
 
 
-def test_the_forward_compiles_its_convolutions_to_eigen_not_ynnpack_on_cpu():
+def test_the_forward_compiles_large_images_with_eigen_convolutions_small_ones_with_ynnpack():
     spec = get_model_spec("selective_raft")
     variables = spec.init(TINY_RAFT)
-    forward = Forward(spec, TINY_RAFT, 2)
-    forward.compile(variables, (1, 64, 96, 3))
-    image = jax.ShapeDtypeStruct((1, 64, 96, 3), np.uint8)
-    default = jax.jit(forward._apply).lower(variables, image, image).compile().as_text()
-    chosen = next(iter(forward._compiled.values())).as_text()
-    assert "ynn_fusion" in default  # XLA:CPU's default: the convolutions are YNNPACK fusions
-    assert "ynn_fusion" not in chosen and " convolution(" in chosen
+    forward = Forward(spec, TINY_RAFT, 1)
+    small, large = (1, 64, 96, 3), (1, 384, 512, 3)
+    for shape in (small, large):
+        forward.compile(variables, shape)
+    program = {shape: forward._compiled[forward._key(shape, np.uint8)].as_text() for shape in (small, large)}
+    assert "ynn_fusion" in program[small]  # XLA:CPU's default: the convolutions are YNNPACK fusions
+    assert "ynn_fusion" not in program[large] and " convolution(" in program[large]
 
 
 # ---------------------------------------------------------------------- end to end

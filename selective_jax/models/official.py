@@ -240,14 +240,14 @@ def _level_arrays(inter: Mapping[str, Any]) -> dict[str, np.ndarray]:
 
 
 def _jit_forward(fn: Callable) -> Callable:
-    """``jax.jit`` for a parity forward (op-by-op dispatch is slow), compiled as
-    :class:`~selective_jax.inference.Forward` compiles (:func:`layers.forward_compiler_options`:
-    on CPU, Eigen's convolutions, not YNNPACK's). The fixture's 2e-4 tolerance on the tanh
-    hidden states, whose pre-activations reach ~400, needs their accuracy (RAFT-Stereo's
-    1/16 hidden state: 1.5e-4 this way, 1.9e-4 op by op). This chooses arithmetic only:
-    ``--float64`` is the exactness check.
+    """``jax.jit`` for a parity forward (op-by-op dispatch is slow), on CPU with Eigen's
+    convolutions (:func:`layers.eigen_convolutions`), as :class:`~selective_jax.inference.Forward`
+    compiles images from 384x512. The fixture's 2e-4 tolerance on the tanh hidden states,
+    whose pre-activations reach ~400, needs their accuracy (RAFT-Stereo's 1/16 hidden
+    state: 1.5e-4 this way, 1.9e-4 op by op). This chooses arithmetic only: ``--float64``
+    is the exactness check.
     """
-    return jax.jit(fn, compiler_options=layers.forward_compiler_options())
+    return jax.jit(fn, compiler_options=layers.eigen_convolutions())
 
 
 def _intermediates_forward(model, variables, image1, image2, iters):

@@ -41,19 +41,27 @@ _WINOGRAD = contextvars.ContextVar("winograd_convolutions", default=None)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 # XLA:CPU compiles convolutions to Eigen's kernels instead of its default YNNPACK fusions.
 _EIGEN_CONVOLUTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+EIGEN_FORWARD_MIN_PIXELS = 384 * 512  # the smallest forward measured faster with them
 
 
-def forward_compiler_options() -> dict[str, str] | None:
-    """Compiler options for a forward program: on CPU, XLA's Eigen convolutions instead of
-    its default YNNPACK kernels, which accumulate float32 less accurately (a 3x3,
-    128-channel conv of values ~50: max error 1.6e-4 against 2.5e-4; PyTorch's CPU kernels
-    0.7e-4) and ran slower on the 2-core VMs (Selective-RAFT's forward at 384x512, 32
-    iterations, 18.0 -> 15.5 s; Selective-IGEV's 14.9 -> 13.3 s; Selective-IGEV at full
-    resolution 260 -> 150 s, peak 7.85 -> 6.96 GiB). Training steps keep YNNPACK: there the
-    two ran alike (Selective-IGEV, 8 iterations: 36.1 and 30.3 s against 30.7 and 32.8 s),
-    and IGEV-Stereo's float32 gradient parity holds with YNNPACK's only (``parity.run_parity``).
-    Other backends: None, their defaults."""
+def eigen_convolutions() -> dict[str, str] | None:
+    """Compiler options for XLA:CPU's Eigen convolutions instead of its default YNNPACK
+    kernels (None off CPU), which accumulate float32 less accurately (a 3x3, 128-channel
+    conv of values ~50: max error 1.6e-4 against 2.5e-4; PyTorch's CPU kernels 0.7e-4)."""
     return _EIGEN_CONVOLUTIONS if jax.default_backend() == "cpu" else None
+
+
+def forward_compiler_options(height: int, width: int) -> dict[str, str] | None:
+    """A forward program's options for (padded) images of ``height`` x ``width``:
+    :func:`eigen_convolutions` from ``EIGEN_FORWARD_MIN_PIXELS``, where they ran faster on
+    the 2-core VMs (Selective-RAFT's forward at 384x512, 32 iterations, 18.0 -> 15.5 s;
+    Selective-IGEV's 14.9 -> 13.3 s; Selective-IGEV at full resolution 260 -> 150 s, peak
+    7.85 -> 6.96 GiB), else XLA's defaults: the tests' tiny models on small images ran
+    slower with them (the smoke training's two validations, 115 -> 129 s). Training steps
+    keep YNNPACK: there the two ran alike (Selective-IGEV, 8 iterations: 36.1 and 30.3 s
+    against 30.7 and 32.8 s), and IGEV-Stereo's float32 gradient parity holds with
+    YNNPACK's only (``parity.run_parity``)."""
+    return eigen_convolutions() if height * width >= EIGEN_FORWARD_MIN_PIXELS else None
 
 
 def conv(
