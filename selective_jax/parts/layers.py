@@ -57,7 +57,8 @@ def forward_compiler_options(height: int, width: int) -> dict[str, str] | None:
     the 2-core VMs (Selective-RAFT's forward at 384x512, 32 iterations, 18.0 -> 15.5 s;
     Selective-IGEV's 14.9 -> 13.3 s; Selective-IGEV at full resolution 260 -> 150 s, peak
     7.85 -> 6.96 GiB), else XLA's defaults: the tests' tiny models on small images ran
-    slower with them (the smoke training's two validations, 115 -> 129 s). Training steps
+    slower with them (the smoke training test 115 -> 129 s, its two validation forwards
+    the only difference). Training steps
     keep YNNPACK: there the two ran alike (Selective-IGEV, 8 iterations: 36.1 and 30.3 s
     against 30.7 and 32.8 s), and IGEV-Stereo's float32 gradient parity holds with
     YNNPACK's only (``parity.run_parity``)."""
