@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 
 from selective_jax.parts import layers
+from selective_jax.parts.cells import ConvLSTM, SelectiveRecurrentUnit
+from selective_jax.parts.correlation import correlation_pyramid, lookup_pooled_row, lookup_row
 from selective_jax.parts.encoders import ContextEncoder, FeatureEncoder
 from selective_jax.parts.geometry import combined_geometry_volume, lookup_geometry
 
@@ -83,6 +85,44 @@ def test_map_rows_broadcasts_a_one_row_operand(monkeypatch):
     want = jax.grad(lambda *a: jnp.sum(function(*a) ** 2), argnums=(0, 1, 2))(x, y, scale)
     for got_grad, want_grad in zip(grads, want):
         np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "unit",
+    [
+        SelectiveRecurrentUnit(fusion="attention"),
+        SelectiveRecurrentUnit("separable", 3, "conv", 3, fusion="sum"),
+        ConvLSTM(),
+    ],
+    ids=["sru-attention", "sru-separable-sum", "lstm"],
+)
+def test_recurrent_unit_on_large_input_parts_is_the_concatenated_one(monkeypatch, unit):
+    """On large maps a cell's gate convs take [h, *x] as parts, each conv'd with its rows
+    of the kernel and summed, never concatenated; the gate update and the SRU's fusion
+    write in place: the concatenated maps' values and gradients (inputs and weights)."""
+    rng = np.random.default_rng(3)
+    h = jnp.asarray(rng.standard_normal((2, 6, 7, 4)), jnp.float32)
+    parts = tuple(jnp.asarray(rng.standard_normal((2, 6, 7, c)), jnp.float32) for c in (3, 5))
+    attention = jax.nn.sigmoid(jnp.asarray(rng.standard_normal((2, 6, 7, 1)), jnp.float32))
+    extra = (attention,) if isinstance(unit, SelectiveRecurrentUnit) else ()
+    variables = unit.init(jax.random.PRNGKey(0), h, parts, *extra)
+
+    def apply(variables, h, parts):
+        out = unit.apply(variables, h, parts, *extra)
+        return out if isinstance(out, tuple) else (out,)
+
+    def run(variables, h, parts):
+        out, vjp = jax.vjp(apply, variables, h, parts)
+        return out, vjp(tuple(jnp.ones_like(o) for o in out))
+
+    # A fresh function per trace: JAX reuses a function's trace, made before the patch.
+    want, want_grads = jax.jit(lambda *a: run(*a))(variables, h, parts)
+    assert "concatenate" in str(jax.make_jaxpr(lambda *a: apply(*a))(variables, h, parts))
+    by_rows(monkeypatch, 2 * h.nbytes // 6)
+    assert "concatenate" not in str(jax.make_jaxpr(lambda *a: apply(*a))(variables, h, parts))
+    got, got_grads = jax.jit(lambda *a: run(*a))(variables, h, parts)
+    for got_leaf, want_leaf in zip(jax.tree_util.tree_leaves((got, got_grads)), jax.tree_util.tree_leaves((want, want_grads))):
+        np.testing.assert_allclose(np.asarray(got_leaf), np.asarray(want_leaf), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("shape", [(2, 12, 7, 5), (1, 6, 4, 5, 3)])  # 2D, and 3D (blocks of depth planes)
@@ -221,12 +261,26 @@ def test_transposed_conv_in_place_is_its_stacked_phases(monkeypatch, shape):
         np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("level", [1, 2, 3])
+def test_pooled_row_lookup_is_the_stored_levels(level):
+    """A correlation level's taps pooled from level 0 under each tap are the stored
+    level's, bit for bit: positions inside, at both edges, outside, fractional, over an
+    odd width (each level drops its odd last entry)."""
+    rng = np.random.default_rng(level)
+    volume = jnp.asarray(rng.standard_normal((2, 3, 5, 29)), jnp.float32)  # levels 29, 14, 7, 3
+    x = jnp.asarray(rng.uniform(-6.0, 34.0 / 2**level, (2, 3, 5)), jnp.float32)
+    x = x.at[0, 0, :3].set(jnp.asarray([0.0, 0.5, 29 // 2**level - 1]))
+    want = lookup_row(correlation_pyramid(volume, level + 1)[level], x, 2)
+    got = jax.jit(lookup_pooled_row, static_argnums=(2, 3))(volume, x, 2, level)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
 def test_large_geometry_volume_pools_its_levels_at_the_taps(monkeypatch):
-    """A large geometry volume keeps level 0 only; its coarser levels' taps, pooled from
-    level 0 under each tap, are the stored pyramid's bit for bit (positions inside, at the
-    edges and outside every level, fractional), and so are the gradients; the correlation,
-    computed after the volume, is the same to float32 rounding (XLA fuses the dependency's
-    zero into the product)."""
+    """A large geometry volume keeps level 0 of both pyramids only; their coarser levels'
+    taps, pooled from level 0 under each tap, are the stored pyramids' (positions inside,
+    at the edges and outside every level, fractional), and so are the gradients: the
+    geometry's bit for bit, the correlation's, computed after the volume, to float32
+    rounding (XLA fuses the dependency's zero into the product)."""
     rng = np.random.default_rng(0)
     geo = jnp.asarray(rng.standard_normal((2, 24, 3, 8, 4)), jnp.float32)  # D = 24: levels 24, 12, 6, 3
     left, right = (jnp.asarray(rng.standard_normal((2, 3, 8, 6)), jnp.float32) for _ in range(2))
@@ -234,16 +288,16 @@ def test_large_geometry_volume_pools_its_levels_at_the_taps(monkeypatch):
     out_grad = jnp.asarray(rng.standard_normal((2, 3, 8, 4 * 5 * 5)), jnp.float32)
 
     def run(geo):
-        stored = len(combined_geometry_volume(left, right, geo, 4).geometry)
+        stored = [sum(level is not None for level in pyramid) for pyramid in combined_geometry_volume(left, right, geo, 4)]
         features, vjp = jax.vjp(lambda g: lookup_geometry(combined_geometry_volume(left, right, g, 4), disp, 2), geo)
         return stored, features, vjp(out_grad)[0]
 
     # A fresh function per jit: JAX reuses a function's trace, made before the patch.
     stored, want, want_grad = jax.jit(lambda g: run(g))(geo)
-    assert stored == 4
+    assert stored == [4, 4]
     monkeypatch.setattr(layers, "IN_PLACE_MIN_BYTES", 1)
     stored, got, got_grad = jax.jit(lambda g: run(g))(geo)
-    assert stored == 1
+    assert stored == [1, 1]
     got, want = (np.asarray(x).reshape(2, 3, 8, 4, 4 + 1, 5) for x in (got, want))  # levels, [C, corr], taps
     np.testing.assert_array_equal(got[..., :4, :], want[..., :4, :])
     np.testing.assert_allclose(got[..., 4, :], want[..., 4, :], rtol=1e-6, atol=1e-6)

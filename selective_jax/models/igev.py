@@ -28,6 +28,8 @@ iteration ``lookup``, ``delta_disp`` and ``mask`` (the scaled mask features).
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -54,13 +56,13 @@ def size_multiple(config: IGEVConfig) -> int:
     return SIZE_MULTIPLE
 
 
-def conv_in_block(x: jax.Array, features: int, stride: int, name: str, dtype: Dtype) -> jax.Array:
+def conv_in_block(views: Sequence[jax.Array], features: int, stride: int, name: str, dtype: Dtype) -> list[jax.Array]:
     """``BasicConv_IN`` then a bias-free 3x3 conv, instance norm and ReLU: the official
     ``stem_2``, ``stem_4`` and ``spx_4`` sequentials, whose children ``<name>_0`` and
-    ``<name>_1`` it builds in the calling module."""
-    x = BasicConv(features, kernel_size=3, stride=stride, padding=1, norm="instance", dtype=dtype, name=f"{name}_0")(x)
-    x = conv(features, kernel_size=3, padding=1, use_bias=False, dtype=dtype, name=f"{name}_1")(x)
-    return nn.relu(instance_norm(x))
+    ``<name>_1`` it builds in the calling module; applied to each of ``views``."""
+    first = BasicConv(features, kernel_size=3, stride=stride, padding=1, norm="instance", dtype=dtype, name=f"{name}_0")
+    second = conv(features, kernel_size=3, padding=1, use_bias=False, dtype=dtype, name=f"{name}_1")
+    return [nn.relu(instance_norm(second(first(x)))) for x in views]
 
 
 class IGEVStereo(nn.Module):
@@ -101,13 +103,15 @@ class IGEVStereo(nn.Module):
         images = jnp.concatenate([image1, image2], axis=0)
 
         # Every 2D norm is per sample (instance norm, frozen batch norm), so both
-        # views go through the feature network and the stems as one batch.
+        # views go through the feature network as one batch; the stems go view by view:
+        # the left's 1/2 map is kept for the last upsampling, where a slice of both
+        # views' map would keep the right's alive too (0.17 GiB at 1984x2880).
         features = FeatureNetwork(dtype, name="feature")(images)
-        stem_2 = conv_in_block(images, 32, 2, "stem_2", dtype)
+        stem_2 = conv_in_block((image1, image2), 32, 2, "stem_2", dtype)
         stem_4 = conv_in_block(stem_2, 48, 2, "stem_4", dtype)
-        features[0] = jnp.concatenate([features[0], stem_4], axis=-1)
+        features[0] = jnp.concatenate([features[0], jnp.concatenate(stem_4, axis=0)], axis=-1)
         features_left = [f[:batch] for f in features]
-        stem_2x = stem_2[:batch]
+        stem_2x = stem_2[0]
 
         match = BasicConv(DESCRIPTOR_CHANNELS, kernel_size=3, padding=1, norm="instance", dtype=dtype, name="conv")(features[0])
         match = conv(DESCRIPTOR_CHANNELS, kernel_size=1, padding=0, dtype=dtype, name="desc")(match)
@@ -133,7 +137,7 @@ class IGEVStereo(nn.Module):
 
         # Superpixel weights of the initial disparity (built at init in any mode).
         if not test_mode or self.is_initializing():
-            spx = conv_in_block(features_left[0], 24, 1, "spx_4", dtype)
+            (spx,) = conv_in_block((features_left[0],), 24, 1, "spx_4", dtype)
             spx = Conv2x(32, "instance", dtype, name="spx_2")(spx, stem_2x)
             spx = conv_transpose(9, dtype=dtype, name="spx_0")(spx)
             init_weights = jax.nn.softmax(spx.astype(real), axis=-1)

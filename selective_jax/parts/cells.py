@@ -26,7 +26,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selective_jax.parts.layers import Dtype, conv
+from selective_jax.parts.layers import Dtype, conv, map_rows
 
 BASELINE_KERNEL_SIZE = 3  # RAFT-Stereo's, IGEV-Stereo's and DLNR's cells
 # Per-gate context biases, in the order the official context convolutions split them,
@@ -35,9 +35,15 @@ GATE_BIASES = {"gru": ("cz", "cr", "cq"), "lstm": ("bi", "bf", "bc", "bo")}
 GATE_BIAS_CONVS = {"gru": "context_zqr_convs", "lstm": "bias_convs"}
 
 
+def input_parts(x: jax.Array | Sequence[jax.Array]) -> tuple[jax.Array, ...]:
+    """A cell's input: one map, or maps whose channels are concatenated in order (the gate
+    convs take them as parts, ``layers.conv2d_of_concatenated``)."""
+    return (x,) if isinstance(x, jax.Array) else tuple(x)
+
+
 def _gru_update(
     h: jax.Array,
-    x: jax.Array,
+    x: jax.Array | Sequence[jax.Array],
     kernel_size: Sequence[int],
     suffix: str,
     dtype: Dtype,
@@ -45,6 +51,7 @@ def _gru_update(
 ) -> jax.Array:
     """One GRU update whose gate convs ``convz<suffix>``, ``convr<suffix>``, ``convq<suffix>``
     are built in the calling module."""
+    x = input_parts(x)
 
     def gate(name):
         return conv(h.shape[-1], kernel_size=tuple(kernel_size), dtype=dtype, name=f"{name}{suffix}")
@@ -52,11 +59,11 @@ def _gru_update(
     def biased(pre_activation, index):
         return pre_activation if gate_biases is None else pre_activation + gate_biases[index]
 
-    hx = jnp.concatenate([h, x], axis=-1)
-    z = nn.sigmoid(biased(gate("convz")(hx), 0))
-    r = nn.sigmoid(biased(gate("convr")(hx), 1))
-    q = jnp.tanh(biased(gate("convq")(jnp.concatenate([r * h, x], axis=-1)), 2))
-    return (1 - z) * h + z * q
+    z = nn.sigmoid(biased(gate("convz")(h, *x), 0))
+    r = nn.sigmoid(biased(gate("convr")(h, *x), 1))
+    q = jnp.tanh(biased(gate("convq")(r * h, *x), 2))
+    # Computed once (in q's buffer, a large map): fused into each consumer, it would keep z and q alive.
+    return map_rows(lambda q, z, h: (1 - z) * h + z * q, q, z, h)
 
 
 class ConvGRU(nn.Module):
@@ -69,7 +76,9 @@ class ConvGRU(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, h: jax.Array, x: jax.Array, gate_biases: Sequence[jax.Array] | None = None) -> jax.Array:
+    def __call__(
+        self, h: jax.Array, x: jax.Array | Sequence[jax.Array], gate_biases: Sequence[jax.Array] | None = None
+    ) -> jax.Array:
         return _gru_update(h, x, (self.kernel_size,) * 2, "", self.dtype, gate_biases)
 
 
@@ -81,7 +90,9 @@ class SeparableConvGRU(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, h: jax.Array, x: jax.Array, gate_biases: Sequence[jax.Array] | None = None) -> jax.Array:
+    def __call__(
+        self, h: jax.Array, x: jax.Array | Sequence[jax.Array], gate_biases: Sequence[jax.Array] | None = None
+    ) -> jax.Array:
         if gate_biases is not None:
             raise ValueError("the separable ConvGRU takes its context in the input, not as gate biases")
         h = _gru_update(h, x, (1, self.kernel_size), "1", self.dtype)
@@ -104,14 +115,14 @@ class ConvLSTM(nn.Module):
 
     @nn.compact
     def __call__(
-        self, state: jax.Array | tuple[jax.Array, jax.Array], x: jax.Array,
+        self, state: jax.Array | tuple[jax.Array, jax.Array], x: jax.Array | Sequence[jax.Array],
         gate_biases: Sequence[jax.Array] | None = None,
     ) -> tuple[jax.Array, jax.Array]:
         c, h = state if isinstance(state, tuple) else (state, state)
-        hx = jnp.concatenate([h, x], axis=-1)
+        x = input_parts(x)
 
         def gate(name, index):
-            pre_activation = conv(h.shape[-1], kernel_size=self.kernel_size, dtype=self.dtype, name=name)(hx)
+            pre_activation = conv(h.shape[-1], kernel_size=self.kernel_size, dtype=self.dtype, name=name)(h, *x)
             return pre_activation if gate_biases is None else pre_activation + gate_biases[index]
 
         forget = nn.sigmoid(gate("conv_ft", 1))
@@ -135,13 +146,13 @@ def fuse(fusion: str, small, large, attention: jax.Array | None):
     if isinstance(small, tuple):
         return tuple(fuse(fusion, s, g, attention) for s, g in zip(small, large))
     if fusion == "sum":
-        return small + large
+        return map_rows(jnp.add, small, large)
     if attention is None:
         raise ValueError(f"fusion {fusion!r} needs the CSA attention map")
     if fusion == "attention":
-        return small * attention + large * (1 - attention)
+        return map_rows(lambda s, g, a: s * a + g * (1 - a), small, large, attention)
     if fusion == "contrary":
-        return small * (1 - attention) + large * attention
+        return map_rows(lambda s, g, a: s * (1 - a) + g * a, small, large, attention)
     raise ValueError(f"unknown fusion {fusion!r}")
 
 
@@ -157,7 +168,7 @@ class SelectiveRecurrentUnit(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, state, x: jax.Array, attention: jax.Array | None = None):
+    def __call__(self, state, x: jax.Array | Sequence[jax.Array], attention: jax.Array | None = None):
         small = make_cell(self.small_cell, self.small_kernel_size, self.dtype, "small_gru")(state, x)
         large = make_cell(self.large_cell, self.large_kernel_size, self.dtype, "large_gru")(state, x)
         return fuse(self.fusion, small, large, attention)

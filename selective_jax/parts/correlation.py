@@ -74,6 +74,25 @@ def lookup_row(volume: jax.Array, x: jax.Array, radius: int) -> jax.Array:
     return values[..., :-1] * (1.0 - weight) + values[..., 1:] * weight
 
 
+def lookup_pooled_row(volume: jax.Array, x: jax.Array, radius: int, level: int) -> jax.Array:
+    """:func:`lookup_row` of :func:`correlation_pyramid`'s ``level`` (V // 2**level
+    entries, each ``level`` rounds of :func:`pool_pairs` over 2**level consecutive entries
+    of level 0) from level 0 ``volume``, pooling only the entries under each looked-up tap:
+    the stored level's values bit for bit. x is in the level's units."""
+    factor = 2**level
+    length = volume.shape[-1] // factor
+    x0 = jnp.floor(x)
+    weight = (x - x0)[..., None]
+    index = x0.astype(jnp.int32)[..., None] + jnp.arange(-radius, radius + 2, dtype=jnp.int32)
+    inside = (index >= 0) & (index < length)
+    entries = jnp.clip(index, 0, length - 1)[..., None] * factor + jnp.arange(factor, dtype=jnp.int32)
+    values = jnp.take_along_axis(volume, entries.reshape(*index.shape[:-1], -1), axis=-1).reshape(entries.shape)
+    for _ in range(level):
+        values = pool_pairs(values)
+    values = jnp.where(inside, values[..., 0], 0.0)
+    return values[..., :-1] * (1.0 - weight) + values[..., 1:] * weight
+
+
 def lookup_pyramid(pyramid: tuple[jax.Array, ...], x: jax.Array, radius: int) -> jax.Array:
     """Taps of every level at ``x / 2**level``, concatenated level by level."""
     return jnp.concatenate(

@@ -17,10 +17,11 @@ align_corners=True)``) and concatenated per level as [geometry (C * (2r+1), chan
 major), correlation (2r+1)]: ``corr_levels * (C + 1) * (2r+1)`` features.
 
 A large geometry volume (:func:`~selective_jax.parts.layers.is_large_map`: at full
-resolution, not at training or KITTI sizes) keeps only its level 0: a coarser level's
-looked-up entries are pooled from level 0's entries under them, by the same pairs in the
-same order, so the features are the stored pyramid's bit for bit (each lookup gathers
-2**i entries per tap at level i instead of one). And the correlation pyramid is then
+resolution, not at training or KITTI sizes) keeps only level 0 of both pyramids: a coarser
+level's looked-up entries are pooled from level 0's entries under them, by the same pairs
+in the same order, so the features are the stored pyramids' bit for bit (each lookup
+gathers 2**i entries per tap at level i instead of one; at Middlebury's 1984x2880 the
+correlation's levels 1-3 would take 0.84 GiB). And the correlation is then
 computed after the geometry volume (:func:`~selective_jax.parts.layers.after`), not while
 the group-wise volume and the first 3D conv's output, 2 GiB each at Middlebury's
 1984x2880 (max_disp 768), are alive beside each other. XLA's plan of that forward: 7.38 -> 6.31 GiB with both (7.22 with only
@@ -35,14 +36,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from selective_jax.parts.correlation import lookup_row, pool_pairs
+from selective_jax.parts.correlation import lookup_pooled_row, lookup_row, pool_pairs
 from selective_jax.parts.layers import after, is_large_map
 
 
 class CombinedGeometryVolume(NamedTuple):
-    """geometry[i]: (B, D / 2**i, H, W, C); correlation[i]: (B, H, W, W / 2**i). Where
-    ``geometry`` holds fewer levels than ``correlation`` (a large volume: level 0 only),
-    the others are pooled from level 0 at the looked-up taps.
+    """geometry[i]: (B, D / 2**i, H, W, C); correlation[i]: (B, H, W, W / 2**i). A level
+    that is None (a large volume's above level 0) is pooled from level 0 at the
+    looked-up taps.
 
     The IGEV family's cost volume; the refinement state is the (positive) disparity."""
 
@@ -69,21 +70,21 @@ def all_pairs_correlation(left: jax.Array, right: jax.Array) -> jax.Array:
 def combined_geometry_volume(
     match_left: jax.Array, match_right: jax.Array, geo_volume: jax.Array, num_levels: int
 ) -> CombinedGeometryVolume:
-    """Both pyramids (a large geometry volume: its level 0 only, the correlation computed
-    after it). geo_volume is the hourglass output (B, D, H, W, C)."""
+    """Both pyramids (a large geometry volume: their level 0 only, the correlation
+    computed after it). geo_volume is the hourglass output (B, D, H, W, C)."""
     real = jnp.promote_types(geo_volume.dtype, jnp.float32)
     geometry = [geo_volume.astype(real)]
     large = is_large_map(geometry[0])
     if large:
         match_left, match_right = after(match_left, geo_volume), after(match_right, geo_volume)
     correlation = [all_pairs_correlation(match_left, match_right)]
-    stored_levels = 1 if large else num_levels
     for level in range(1, num_levels):
         if geo_volume.shape[1] < 2**level:
             raise ValueError("the geometry pyramid ran out of disparities: use fewer corr_levels or a larger max_disp")
-        if level < stored_levels:
-            geometry.append(pool_pairs(geometry[-1], axis=1))
-        correlation.append(pool_pairs(correlation[-1]))
+        if match_right.shape[2] < 2**level:
+            raise ValueError("the correlation pyramid ran out of width: use fewer corr_levels or wider images")
+        geometry.append(None if large else pool_pairs(geometry[-1], axis=1))
+        correlation.append(None if large else pool_pairs(correlation[-1]))
     return CombinedGeometryVolume(tuple(geometry), tuple(correlation))
 
 
@@ -135,12 +136,15 @@ def lookup_geometry(volume: CombinedGeometryVolume, disp: jax.Array, radius: int
     batch, height, width = disp.shape
     match_x = jnp.arange(width, dtype=disp.dtype) - disp
     features = []
-    for i, correlation in enumerate(volume.correlation):
+    for i, (geometry, correlation) in enumerate(zip(volume.geometry, volume.correlation)):
         scale = 2.0**i
-        if i < len(volume.geometry):
-            taps = lookup_disparity_axis(volume.geometry[i], disp / scale, radius)
+        if geometry is not None:
+            taps = lookup_disparity_axis(geometry, disp / scale, radius)
         else:
             taps = lookup_pooled_disparity_axis(volume.geometry[0], disp / scale, radius, i)
         features.append(taps.reshape(batch, height, width, -1))
-        features.append(lookup_row(correlation, match_x / scale, radius))
+        if correlation is not None:
+            features.append(lookup_row(correlation, match_x / scale, radius))
+        else:
+            features.append(lookup_pooled_row(volume.correlation[0], match_x / scale, radius, i))
     return jnp.concatenate(features, axis=-1)

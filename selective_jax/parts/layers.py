@@ -123,18 +123,27 @@ class Conv2d(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        if x.ndim != 4:
-            raise ValueError(f"Conv2d takes (batch, height, width, channels), got shape {x.shape}")
-        kernel, bias = _kernel_and_bias(self, x)
-        return conv2d(x.astype(self.dtype), kernel, self.strides, [(p, p) for p in self.padding], self.dilation, bias=bias)
+    def __call__(self, *inputs: jax.Array) -> jax.Array:
+        """The conv of ``inputs`` concatenated along their channels (one input: the conv of it)."""
+        if not inputs or any(x.ndim != 4 for x in inputs):
+            raise ValueError(f"Conv2d takes (batch, height, width, channels) maps, got shapes {[x.shape for x in inputs]}")
+        if len({x.shape[:-1] for x in inputs}) != 1:
+            raise ValueError(f"Conv2d concatenates maps of one size, got shapes {[x.shape for x in inputs]}")
+        inputs = [x.astype(self.dtype) for x in inputs]
+        kernel, bias = _kernel_and_bias(self, inputs[0], sum(x.shape[-1] for x in inputs))
+        padding = [(p, p) for p in self.padding]
+        if len(inputs) == 1:
+            return conv2d(inputs[0], kernel, self.strides, padding, self.dilation, bias=bias)
+        return conv2d_of_concatenated(inputs, kernel, self.strides, padding, self.dilation, bias=bias)
 
 
-def _kernel_and_bias(module: nn.Module, x: jax.Array) -> tuple[jax.Array, jax.Array | None]:
+def _kernel_and_bias(
+    module: nn.Module, x: jax.Array, in_channels: int | None = None
+) -> tuple[jax.Array, jax.Array | None]:
     """A conv module's ``kernel`` (*kernel_size, in, out), lecun-normal, and ``bias`` (out,),
     zeros, or None without ``use_bias``: float32 parameters in ``module.dtype``, as
-    ``nn.Conv`` makes them."""
-    shape = (*module.kernel_size, x.shape[-1], module.features)
+    ``nn.Conv`` makes them; ``in``: ``in_channels``, else ``x``'s channels."""
+    shape = (*module.kernel_size, x.shape[-1] if in_channels is None else in_channels, module.features)
     kernel = module.param("kernel", nn.initializers.lecun_normal(), shape, jnp.float32).astype(module.dtype)
     if not module.use_bias:
         return kernel, None
@@ -223,6 +232,39 @@ def conv2d(
     if winograd_applies(x, kernel, strides, padding, dilation):
         return where_not_differentiated(whole, _winograd_conv2d)(x, kernel, bias)
     return whole(x, kernel, bias)
+
+
+def conv2d_of_concatenated(
+    inputs: Sequence[jax.Array],
+    kernel: jax.Array,
+    strides: Sequence[int] = (1, 1),
+    padding: Sequence[tuple[int, int]] = ((0, 0), (0, 0)),
+    dilation: Sequence[int] = (1, 1),
+    bias: jax.Array | None = None,
+) -> jax.Array:
+    """:func:`conv2d` of ``inputs`` concatenated along their channels. Where that
+    concatenation would be a large map (:func:`is_large_map`), the sum of each input's
+    conv with its rows of the kernel instead, the concatenation never built: a recurrent
+    cell's gates take [h, x] (at full resolution, Selective-IGEV's 1/4 level concatenates
+    512 channels, 0.68 GiB, once per gate and branch). The same products per output pixel,
+    summed in another order. The kernel rows of every input after the first are made to
+    depend on the sum so far (:func:`after`): one partial conv output is alive at a
+    time, and inside a loop a constant input's conv (the context's) is not hoisted out of
+    it, its output alive across the loop."""
+    strides, dilation = tuple(strides), tuple(dilation)
+    padding = tuple((int(lo), int(hi)) for lo, hi in padding)
+    shape = (*inputs[0].shape[:-1], sum(x.shape[-1] for x in inputs))
+    if not is_large_map(jax.ShapeDtypeStruct(shape, inputs[0].dtype)):
+        return conv2d(jnp.concatenate(inputs, axis=-1), kernel, strides, padding, dilation, bias=bias)
+    total, start = None, 0
+    for x in inputs:
+        part = kernel[:, :, start:start + x.shape[-1]]
+        part = part if total is None else after(part, total)
+        start += x.shape[-1]
+        kernel_gradient = resolve_kernel_gradient("auto", _kernel_gradient_macs(x, part, strides, padding, dilation))
+        y = _conv2d_whole(x, part, None, strides, padding, dilation, kernel_gradient)
+        total = y if total is None else map_rows(jnp.add, total, y)
+    return total if bias is None else map_rows(jnp.add, total, bias.reshape(1, 1, 1, -1))
 
 
 def _lax_conv2d(x, kernel, strides, padding, dilation):

@@ -166,7 +166,7 @@ class MultiLevelUpdateBlock(nn.Module):
 
         def update(level: int, *inputs: jax.Array) -> None:
             own = [context.inp[level]] if context.inp is not None else []
-            x = jnp.concatenate([*own, *inputs], axis=-1)
+            x = (*own, *inputs)
             if cfg.recurrent_unit == "sru":
                 side = None if context.attention is None else context.attention[level]
             else:
