@@ -87,6 +87,39 @@ def test_map_rows_broadcasts_a_one_row_operand(monkeypatch):
         np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("large", [False, True])
+def test_conv_of_concatenated_parts_is_the_concatenations_conv(monkeypatch, large):
+    """Differentiated (the training step), or forward on a large map, a conv of parts is the
+    sum of each part's conv, no concatenation built: the concatenation's conv's values and
+    gradients (parts, kernel, bias); a forward on small maps convolves the concatenation."""
+    rng = np.random.default_rng(4)
+    parts = tuple(jnp.asarray(rng.standard_normal((2, 6, 7, c)), jnp.float32) for c in (4, 3, 5))
+    kernel = jnp.asarray(rng.standard_normal((3, 3, 12, 6)), jnp.float32)
+    bias = jnp.asarray(rng.standard_normal(6), jnp.float32)
+    out_grad = jnp.asarray(rng.standard_normal((2, 6, 7, 6)), jnp.float32)
+    padding = ((1, 1), (1, 1))
+
+    def by_parts(parts, kernel, bias):
+        return layers.conv2d_of_concatenated(parts, kernel, (1, 1), padding, bias=bias)
+
+    def concatenated(parts, kernel, bias):
+        return layers.conv2d(jnp.concatenate(parts, axis=-1), kernel, (1, 1), padding, bias=bias)
+
+    def gradients(function):
+        return jax.vjp(function, parts, kernel, bias)[1](out_grad)
+
+    if large:
+        by_rows(monkeypatch, 2 * parts[0].nbytes // 6)
+    forward = str(jax.make_jaxpr(lambda *a: by_parts(*a))(parts, kernel, bias))
+    assert ("concatenate" in forward) is not large
+    assert "concatenate" not in str(jax.make_jaxpr(lambda: gradients(by_parts))())
+    got, want = jax.jit(lambda *a: by_parts(*a))(parts, kernel, bias), jax.jit(concatenated)(parts, kernel, bias)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+    got_grads, want_grads = jax.jit(lambda: gradients(by_parts))(), jax.jit(lambda: gradients(concatenated))()
+    for got_grad, want_grad in zip(jax.tree_util.tree_leaves(got_grads), jax.tree_util.tree_leaves(want_grads)):
+        np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-5, atol=1e-4)
+
+
 @pytest.mark.parametrize(
     "unit",
     [
@@ -99,7 +132,7 @@ def test_map_rows_broadcasts_a_one_row_operand(monkeypatch):
 def test_recurrent_unit_on_large_input_parts_is_the_concatenated_one(monkeypatch, unit):
     """On large maps a cell's gate convs take [h, *x] as parts, each conv'd with its rows
     of the kernel and summed, never concatenated; the gate update and the SRU's fusion
-    write in place: the concatenated maps' values and gradients (inputs and weights)."""
+    write in place: the small maps' values and gradients (inputs and weights)."""
     rng = np.random.default_rng(3)
     h = jnp.asarray(rng.standard_normal((2, 6, 7, 4)), jnp.float32)
     parts = tuple(jnp.asarray(rng.standard_normal((2, 6, 7, c)), jnp.float32) for c in (3, 5))

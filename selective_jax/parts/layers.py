@@ -242,20 +242,34 @@ def conv2d_of_concatenated(
     dilation: Sequence[int] = (1, 1),
     bias: jax.Array | None = None,
 ) -> jax.Array:
-    """:func:`conv2d` of ``inputs`` concatenated along their channels. Where that
-    concatenation would be a large map (:func:`is_large_map`), the sum of each input's
-    conv with its rows of the kernel instead, the concatenation never built: a recurrent
-    cell's gates take [h, x] (at full resolution, Selective-IGEV's 1/4 level concatenates
-    512 channels, 0.68 GiB, once per gate and branch). The same products per output pixel,
-    summed in another order. The kernel rows of every input after the first are made to
-    depend on the sum so far (:func:`after`): one partial conv output is alive at a
-    time, and inside a loop a constant input's conv (the context's) is not hoisted out of
-    it, its output alive across the loop."""
+    """:func:`conv2d` of ``inputs`` concatenated along their channels: where it is
+    differentiated or the concatenation would be a large map (:func:`is_large_map`), the sum
+    of each input's conv with its rows of the kernel (:func:`_conv2d_by_parts`), the
+    concatenation never built. A recurrent cell's gates take [h, x]: at full resolution
+    Selective-IGEV's 1/4 level concatenated 512 channels, 0.68 GiB, per gate and branch, and
+    a training step kept every iteration's concatenations for its backward pass beside the
+    parts they copy (Selective-RAFT's 4-iteration step at 320x736: plan 4.96 -> 4.22 GiB, as
+    fast). Elsewhere (a forward on small maps) one conv of the concatenation, as fast and
+    open to Winograd's form (:func:`winograd_applies`)."""
     strides, dilation = tuple(strides), tuple(dilation)
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
+    by_parts = functools.partial(_conv2d_by_parts, strides=strides, padding=padding, dilation=dilation)
     shape = (*inputs[0].shape[:-1], sum(x.shape[-1] for x in inputs))
-    if not is_large_map(jax.ShapeDtypeStruct(shape, inputs[0].dtype)):
+    if is_large_map(jax.ShapeDtypeStruct(shape, inputs[0].dtype)):
+        return by_parts(tuple(inputs), kernel, bias)
+
+    def concatenated(inputs, kernel, bias):
         return conv2d(jnp.concatenate(inputs, axis=-1), kernel, strides, padding, dilation, bias=bias)
+
+    return where_not_differentiated(by_parts, concatenated)(tuple(inputs), kernel, bias)
+
+
+def _conv2d_by_parts(inputs, kernel, bias, strides, padding, dilation):
+    """The sum over ``inputs`` of each one's conv with its rows of ``kernel``: the same
+    products per output pixel as the conv of their concatenation, summed in another order.
+    The kernel rows of every input after the first depend on the sum so far (:func:`after`):
+    one partial output is alive at a time, and inside a loop a constant input's conv (the
+    context's) is not hoisted out of it, its output alive across the loop."""
     total, start = None, 0
     for x in inputs:
         part = kernel[:, :, start:start + x.shape[-1]]
