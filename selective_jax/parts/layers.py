@@ -58,8 +58,9 @@ def forward_compiler_options(height: int, width: int) -> dict[str, str] | None:
     Selective-IGEV's 14.9 -> 13.3 s; Selective-IGEV at full resolution 260 -> 150 s, peak
     7.85 -> 6.96 GiB), else XLA's defaults: the tests' tiny models on small images ran
     slower with them (the smoke training test 115 -> 129 s, its two validation forwards
-    the only difference). Training steps keep YNNPACK: there the two ran alike
-    (Selective-IGEV, 8 iterations: 36.1 and 30.3 s against 30.7 and 32.8 s), and
+    the only difference). Training steps keep YNNPACK: there the two ran alike at 8
+    iterations (Selective-IGEV: 36.1 and 30.3 s against 30.7 and 32.8 s) and Eigen's lost
+    at 22 (82.6 s, peak 17.70 GiB against 104.1 s, 18.48 GiB, one process each), and
     IGEV-Stereo's float32 gradient parity holds with YNNPACK's only (``parity.run_parity``)."""
     return eigen_convolutions() if height * width >= EIGEN_FORWARD_MIN_PIXELS else None
 
