@@ -131,20 +131,18 @@ class Conv2d(nn.Module):
         if len({x.shape[:-1] for x in inputs}) != 1:
             raise ValueError(f"Conv2d concatenates maps of one size, got shapes {[x.shape for x in inputs]}")
         inputs = [x.astype(self.dtype) for x in inputs]
-        kernel, bias = _kernel_and_bias(self, inputs[0], sum(x.shape[-1] for x in inputs))
+        kernel, bias = _kernel_and_bias(self, sum(x.shape[-1] for x in inputs))
         padding = [(p, p) for p in self.padding]
         if len(inputs) == 1:
             return conv2d(inputs[0], kernel, self.strides, padding, self.dilation, bias=bias)
         return conv2d_of_concatenated(inputs, kernel, self.strides, padding, self.dilation, bias=bias)
 
 
-def _kernel_and_bias(
-    module: nn.Module, x: jax.Array, in_channels: int | None = None
-) -> tuple[jax.Array, jax.Array | None]:
+def _kernel_and_bias(module: nn.Module, in_channels: int) -> tuple[jax.Array, jax.Array | None]:
     """A conv module's ``kernel`` (*kernel_size, in, out), lecun-normal, and ``bias`` (out,),
     zeros, or None without ``use_bias``: float32 parameters in ``module.dtype``, as
-    ``nn.Conv`` makes them; ``in``: ``in_channels``, else ``x``'s channels."""
-    shape = (*module.kernel_size, x.shape[-1] if in_channels is None else in_channels, module.features)
+    ``nn.Conv`` makes them."""
+    shape = (*module.kernel_size, in_channels, module.features)
     kernel = module.param("kernel", nn.initializers.lecun_normal(), shape, jnp.float32).astype(module.dtype)
     if not module.use_bias:
         return kernel, None
@@ -223,10 +221,7 @@ def conv2d(
     (:func:`winograd_applies`)."""
     strides, dilation = tuple(strides), tuple(dilation)
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
-    kernel_gradient = resolve_kernel_gradient(kernel_gradient, _kernel_gradient_macs(x, kernel, strides, padding, dilation))
-    whole = functools.partial(
-        _conv2d_whole, strides=strides, padding=padding, dilation=dilation, kernel_gradient=kernel_gradient
-    )
+    whole = _whole_conv2d(x, kernel, strides, padding, dilation, kernel_gradient)
     rows = _in_place_conv_rows(x, kernel, strides, padding, dilation)
     if rows is not None:
         return where_not_differentiated(whole, functools.partial(_conv2d_in_place, padding=padding, rows=rows))(x, kernel, bias)
@@ -276,8 +271,7 @@ def _conv2d_by_parts(inputs, kernel, bias, strides, padding, dilation):
         part = kernel[:, :, start:start + x.shape[-1]]
         part = part if total is None else after(part, total)
         start += x.shape[-1]
-        kernel_gradient = resolve_kernel_gradient("auto", _kernel_gradient_macs(x, part, strides, padding, dilation))
-        y = _conv2d_whole(x, part, None, strides, padding, dilation, kernel_gradient)
+        y = _whole_conv2d(x, part, strides, padding, dilation)(x, part, None)
         total = y if total is None else map_rows(jnp.add, total, y)
     return total if bias is None else map_rows(jnp.add, total, bias.reshape(1, 1, 1, -1))
 
@@ -285,6 +279,15 @@ def _conv2d_by_parts(inputs, kernel, bias, strides, padding, dilation):
 def _lax_conv2d(x, kernel, strides, padding, dilation):
     return jax.lax.conv_general_dilated(
         x, kernel, strides, padding, rhs_dilation=dilation, dimension_numbers=_NHWC_HWIO
+    )
+
+
+def _whole_conv2d(x, kernel, strides, padding, dilation, kernel_gradient="auto"):
+    """:func:`_conv2d_whole` ``(x, kernel, bias)`` with the kernel gradient resolved for
+    this conv's size (:func:`resolve_kernel_gradient`): no in-place or Winograd form."""
+    kernel_gradient = resolve_kernel_gradient(kernel_gradient, _kernel_gradient_macs(x, kernel, strides, padding, dilation))
+    return functools.partial(
+        _conv2d_whole, strides=strides, padding=padding, dilation=dilation, kernel_gradient=kernel_gradient
     )
 
 
@@ -761,7 +764,7 @@ class Conv3d(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         if x.ndim != 5:
             raise ValueError(f"Conv3d takes (batch, depth, height, width, channels), got shape {x.shape}")
-        kernel, bias = _kernel_and_bias(self, x)
+        kernel, bias = _kernel_and_bias(self, x.shape[-1])
         y = conv3d(x.astype(self.dtype), kernel, self.strides, self.padding, self.lowering)
         return y if bias is None else map_rows(jnp.add, y, bias.reshape(1, 1, 1, 1, -1))
 
