@@ -284,6 +284,32 @@ def test_conv_kernel_gradient_by_taps_is_the_convolutions_gradient(
     np.testing.assert_array_equal(np.asarray(x_grad_taps), np.asarray(x_grad_xla))
 
 
+@pytest.mark.parametrize("stride, padding", [((1, 1), ((0, 0), (0, 0))), ((2, 2), ((0, 0), (0, 0))), ((2, 1), ((1, 0), (0, 2)))])
+def test_cpu_pointwise_conv_is_a_matrix_product_with_the_convolutions_values(stride, padding):
+    """On CPU a 1x1 conv is a product over the channels (``layers._pointwise_conv2d``; no
+    XLA convolution in it): its output, input gradient and kernel gradient are a float64
+    numpy sum over the (padded, strided) pixels'."""
+    from selective_jax.parts import layers
+
+    rng = np.random.default_rng(4)
+    x, weight = rng.standard_normal((2, 9, 11, 6)), rng.standard_normal((1, 1, 6, 5))
+    convolve = lambda x, w: layers.conv2d(x, w, stride, padding, kernel_gradient="xla")  # noqa: E731
+    inputs = jnp.asarray(x, jnp.float32), jnp.asarray(weight, jnp.float32)
+    primitives = {e.primitive.name for e in jax.make_jaxpr(convolve)(*inputs).jaxpr.eqns}
+    assert ("conv_general_dilated" in primitives) is (jax.default_backend() != "cpu"), primitives
+    pixels = np.pad(x, ((0, 0), *padding, (0, 0)))[:, ::stride[0], ::stride[1]]
+    out_grad = rng.standard_normal((*pixels.shape[:3], 5))
+    y, vjp = jax.vjp(convolve, *inputs)
+    x_grad, kernel_grad = vjp(jnp.asarray(out_grad, jnp.float32))
+    padded_grad = np.zeros(np.pad(x, ((0, 0), *padding, (0, 0))).shape)
+    padded_grad[:, ::stride[0], ::stride[1]] = out_grad @ weight[0, 0].T
+    (top, bottom), (left, right) = padding
+    expected_x_grad = padded_grad[:, top:padded_grad.shape[1] - bottom, left:padded_grad.shape[2] - right]
+    for got, expected in [(y, pixels @ weight[0, 0]), (x_grad, expected_x_grad),
+                          (kernel_grad, np.einsum("nhwc,nhwo->co", pixels, out_grad)[None, None])]:
+        np.testing.assert_allclose(np.asarray(got), expected, atol=2e-6 * np.abs(expected).max())
+
+
 @pytest.mark.parametrize(
     "batch, height, width, in_channels, out_channels",
     [(1, 8, 12, 128, 64), (2, 7, 9, 160, 96)],  # odd sizes: a tile row and column beyond the edge, cropped

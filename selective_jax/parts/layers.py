@@ -28,7 +28,7 @@ NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
 CONV3D_LOWERINGS = ("auto", "conv3d", "conv2d")
 CONV3D_BLOCK_BYTES = 256 * 2**20  # the planes of output (per batch item) a "conv2d"-lowered 3D conv computes at once
 KERNEL_GRADIENTS = ("auto", "xla", "taps")
-PATCH_MAX_COLUMNS = 1024  # kernel taps x input channels up to which "taps" takes its patches form
+PATCH_MAX_COLUMNS = 3456  # kernel taps x input channels (3x3 x 384) up to which "taps" takes its patches form
 PATCH_BLOCK_BYTES = 4 * 2**20  # the input patches one step of that form builds
 IN_PLACE_MIN_BYTES = 128 * 2**20  # the maps from which same-shape convs, map_rows and norms go by blocks of rows
 IN_PLACE_BLOCK_BYTES = 32 * 2**20  # the rows of such a map one step takes
@@ -277,9 +277,24 @@ def _conv2d_by_parts(inputs, kernel, bias, strides, padding, dilation):
 
 
 def _lax_conv2d(x, kernel, strides, padding, dilation):
+    """``lax.conv_general_dilated``, NHWC/HWIO; on CPU a 1x1 kernel's conv is a matrix
+    product over the channels (:func:`_pointwise_conv2d`)."""
+    if kernel.shape[:2] == (1, 1) and jax.default_backend() == "cpu":
+        return _pointwise_conv2d(x, kernel, strides, padding)
     return jax.lax.conv_general_dilated(
         x, kernel, strides, padding, rhs_dilation=dilation, dimension_numbers=_NHWC_HWIO
     )
+
+
+def _pointwise_conv2d(x, kernel, strides, padding):
+    """A 1x1 conv as the product of the (padded, strided) pixels and the kernel's one
+    tap: the same products per output pixel. XLA:CPU's 1x1 convolutions run at half its
+    matrix products' speed forward and a quarter for the gradients (128 -> 128 at
+    80x184: 6.6 against 3.1 ms forward, 30.9 against 7.9 ms for both gradients)."""
+    if any(lo or hi for lo, hi in padding):
+        x = _pad_spatial(x, padding)
+    x = x[:, ::strides[0], ::strides[1]]
+    return jax.lax.dot_general(x, kernel[0, 0], (((3,), (0,)), ((), ())))
 
 
 def _whole_conv2d(x, kernel, strides, padding, dilation, kernel_gradient="auto"):
@@ -486,7 +501,9 @@ def _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dil
     input patches (every tap's window side by side, ``PATCH_BLOCK_BYTES`` at most), summed.
     A per-tap product with few channels on both sides runs far below the CPU's speed
     (a 7x7 3 -> 64 convolution at 320x736: 0.7 s against 0.09 s; 3x3 64 -> 64: 0.7 against
-    0.4 s), and all patches at once would be the input times the taps in memory."""
+    0.4 s), and so does one of 128 (3x3 128 -> 128 at 80x184: 74-76 against 34-53 ms;
+    384 -> 128: 126 against 113 ms; 512 -> 128: 159 against 163-230 ms, left per tap); all
+    patches at once would be the input times the taps in memory (and ran slower: 96 ms)."""
     kh, kw, in_channels, out_channels = kernel_shape
     batch, out_h, out_w, _ = out_grad.shape
     accumulate = jnp.promote_types(x.dtype, jnp.float32)
