@@ -290,7 +290,9 @@ def _pointwise_conv2d(x, kernel, strides, padding):
     """A 1x1 conv as the product of the (padded, strided) pixels and the kernel's one
     tap: the same products per output pixel. XLA:CPU's 1x1 convolutions run at half its
     matrix products' speed forward and a quarter for the gradients (128 -> 128 at
-    80x184: 6.6 against 3.1 ms forward, 30.9 against 7.9 ms for both gradients)."""
+    80x184: 6.6 against 3.1 ms forward, 30.9 against 7.9 ms for both gradients); in a
+    training step the two ran alike, and the step's plan took less memory (Selective-IGEV,
+    22 iterations: 12.54 -> 11.15 GiB)."""
     if any(lo or hi for lo, hi in padding):
         x = _pad_spatial(x, padding)
     x = x[:, ::strides[0], ::strides[1]]
