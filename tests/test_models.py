@@ -217,7 +217,7 @@ def test_slot_combinations_that_do_not_compose_are_refused(model, fields, messag
 
 
 @pytest.mark.parametrize("name", ["selective_raft", "selective_igev", "dlnr"])
-def test_the_training_step_unrolls_on_cpu_unless_the_config_says(name):
+def test_the_training_step_unrolls_on_cpu_and_hoists_the_context_convs_unless_the_config_says(name):
     spec = get_model_spec(name)
     assert spec.config().unroll_iterations is None  # the rolled scan, outside training
     assert trainer.training_model_config(spec.config()).unroll_iterations is (jax.default_backend() == "cpu")
@@ -225,6 +225,8 @@ def test_the_training_step_unrolls_on_cpu_unless_the_config_says(name):
     assert step_model.config.unroll_iterations is (jax.default_backend() == "cpu")
     for choice in (True, False):
         assert trainer.training_model_config(spec.config(unroll_iterations=choice)).unroll_iterations is choice
+        assert trainer.training_model_config(spec.config(hoist_context_convs=choice)).hoist_context_convs is choice
+    assert spec.config().hoist_context_convs is None and step_model.config.hoist_context_convs is True
 
 
 def test_the_tools_ask_for_the_memory_scheduler_unless_xla_flags_choose(monkeypatch):

@@ -116,13 +116,14 @@ def _synthetic_batch(seed: int, batch_size: int = 2):
     }
 
 
-def test_remat_and_unrolling_change_memory_not_the_gradient():
+def test_remat_unrolling_and_hoisting_change_memory_and_time_not_the_gradient():
     batch = _synthetic_batch(4)
     results = {}
     for name, options in {
         "unrolled": {},
         "unrolled + remat": {"remat": True},
         "scanned + remat": {"remat": True, "unroll_iterations": False},
+        "context convs in every iteration": {"hoist_context_convs": False},
     }.items():
         trainer, state = _tiny_trainer(**options)
 
@@ -157,6 +158,32 @@ def test_the_training_step_takes_per_tap_kernel_gradients_on_cpu(monkeypatch):
     every = convolutions()
     assert every["xla"] > 0  # forward and input gradients are XLA's
     assert (every["xla_kernel_gradients"] == 0) is (jax.default_backend() == "cpu"), every
+
+
+def _convolutions_in_loops(jaxpr, inside: bool = False) -> int:
+    """The convolutions of a jaxpr inside its scans (any depth)."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += inside and eqn.primitive.name == "conv_general_dilated"
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (list, tuple)) else [param]:
+                if isinstance(sub, (jax.extend.core.ClosedJaxpr, jax.extend.core.Jaxpr)):
+                    count += _convolutions_in_loops(getattr(sub, "jaxpr", sub), inside or eqn.primitive.name == "scan")
+    return count
+
+
+def test_the_training_step_convolves_the_context_once_before_the_iterations():
+    """``hoist_context_convs`` (True in the training step): per level and gate, the conv
+    of the context leaves the iterations, with its input and kernel gradients: three
+    convolutions per gate of each branch with XLA convolutions (on CPU the small branch's
+    1x1 ones are matrix products)."""
+    def in_loops(**options):
+        trainer, state = _tiny_trainer(**options)
+        return _convolutions_in_loops(jax.make_jaxpr(trainer.step)(state, trainer.global_batch(_synthetic_batch(0))).jaxpr)
+
+    branches = 1 if jax.default_backend() == "cpu" else 2
+    levels = TINY_ARCH["selective_raft"]["n_gru_layers"]
+    assert in_loops(hoist_context_convs=False) - in_loops() == 3 * 3 * levels * branches
 
 
 def test_non_finite_step_freezes_the_state_and_names_the_step(tmp_path):

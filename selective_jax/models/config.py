@@ -110,6 +110,14 @@ class IterativeConfig:
         intermediates are not collected). The ONNX export sets "lax_scan": jax2onnx
         traces with a patched ``jnp.shape`` that nn.scan cannot take, and converts a
         ``lax.scan`` to one ONNX ``Loop`` (``selective_jax.export``).
+      hoist_context_convs: compute the recurrent units' gate convs of the context (the
+        input every iteration shares) once before the iterations, as a "lax_scan"
+        (True); in every iteration, as the official code (False); or None: True in the
+        training step, False elsewhere. Differentiated, the iterations' gradients of
+        that conv are summed into one input and one kernel gradient instead of one of
+        each per iteration (the context is a quarter to a third of a gate's input); a
+        forward would keep those convs alive through the loop (Selective-IGEV at full
+        resolution: about 1.4 GB more).
     """
 
 
@@ -130,10 +138,12 @@ class IterativeConfig:
     remat: bool = False
     unroll_iterations: bool | None = None
     iteration_lowering: str = "scan"
+    hoist_context_convs: bool | None = None
 
     def __post_init__(self):
-        if self.unroll_iterations not in (None, True, False):
-            raise ConfigError(f"unroll_iterations must be true, false or null, got {self.unroll_iterations!r}")
+        for name in ("unroll_iterations", "hoist_context_convs"):
+            if getattr(self, name) not in (None, True, False):
+                raise ConfigError(f"{name} must be true, false or null, got {getattr(self, name)!r}")
         if not 1 <= self.n_gru_layers <= 3:
             raise ConfigError(f"n_gru_layers must be 1, 2 or 3, got {self.n_gru_layers}")
         if self.corr_levels < 1 or self.corr_radius < 0:

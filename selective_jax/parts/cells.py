@@ -20,6 +20,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import flax.linen as nn
@@ -41,6 +42,12 @@ def input_parts(x: jax.Array | Sequence[jax.Array]) -> tuple[jax.Array, ...]:
     return (x,) if isinstance(x, jax.Array) else tuple(x)
 
 
+def constant_parts(x: Sequence[jax.Array], constant_inputs: int) -> tuple[bool, ...]:
+    """The ``constant`` flags of a gate conv on ``(h, *x)`` whose first ``constant_inputs``
+    parts of ``x`` are the same in every iteration (``layers.Conv2d``)."""
+    return (False, *(index < constant_inputs for index in range(len(x))))
+
+
 def _gru_update(
     h: jax.Array,
     x: jax.Array | Sequence[jax.Array],
@@ -48,13 +55,17 @@ def _gru_update(
     suffix: str,
     dtype: Dtype,
     gate_biases: Sequence[jax.Array] | None = None,
+    constant_inputs: int = 0,
 ) -> jax.Array:
     """One GRU update whose gate convs ``convz<suffix>``, ``convr<suffix>``, ``convq<suffix>``
-    are built in the calling module."""
+    are built in the calling module; the first ``constant_inputs`` parts of ``x`` are the
+    same in every iteration (:func:`constant_parts`)."""
     x = input_parts(x)
+    constant = constant_parts(x, constant_inputs)
 
     def gate(name):
-        return conv(h.shape[-1], kernel_size=tuple(kernel_size), dtype=dtype, name=f"{name}{suffix}")
+        module = conv(h.shape[-1], kernel_size=tuple(kernel_size), dtype=dtype, name=f"{name}{suffix}")
+        return functools.partial(module, constant=constant)
 
     def biased(pre_activation, index):
         return pre_activation if gate_biases is None else pre_activation + gate_biases[index]
@@ -69,7 +80,9 @@ def _gru_update(
 class ConvGRU(nn.Module):
     """A convolutional GRU (Eq. 4); all three gates share one k x k kernel.
 
-    ``gate_biases``: (cz, cr, cq), each like ``h``, added to the gates' pre-activations.
+    ``gate_biases``: (cz, cr, cq), each like ``h``, added to the gates' pre-activations;
+    ``constant_inputs``: the leading parts of ``x`` that every iteration shares
+    (:func:`constant_parts`), as for every cell.
     """
 
     kernel_size: int = 3
@@ -77,9 +90,10 @@ class ConvGRU(nn.Module):
 
     @nn.compact
     def __call__(
-        self, h: jax.Array, x: jax.Array | Sequence[jax.Array], gate_biases: Sequence[jax.Array] | None = None
+        self, h: jax.Array, x: jax.Array | Sequence[jax.Array], gate_biases: Sequence[jax.Array] | None = None,
+        constant_inputs: int = 0,
     ) -> jax.Array:
-        return _gru_update(h, x, (self.kernel_size,) * 2, "", self.dtype, gate_biases)
+        return _gru_update(h, x, (self.kernel_size,) * 2, "", self.dtype, gate_biases, constant_inputs)
 
 
 class SeparableConvGRU(nn.Module):
@@ -91,12 +105,13 @@ class SeparableConvGRU(nn.Module):
 
     @nn.compact
     def __call__(
-        self, h: jax.Array, x: jax.Array | Sequence[jax.Array], gate_biases: Sequence[jax.Array] | None = None
+        self, h: jax.Array, x: jax.Array | Sequence[jax.Array], gate_biases: Sequence[jax.Array] | None = None,
+        constant_inputs: int = 0,
     ) -> jax.Array:
         if gate_biases is not None:
             raise ValueError("the separable ConvGRU takes its context in the input, not as gate biases")
-        h = _gru_update(h, x, (1, self.kernel_size), "1", self.dtype)
-        return _gru_update(h, x, (self.kernel_size, 1), "2", self.dtype)
+        h = _gru_update(h, x, (1, self.kernel_size), "1", self.dtype, constant_inputs=constant_inputs)
+        return _gru_update(h, x, (self.kernel_size, 1), "2", self.dtype, constant_inputs=constant_inputs)
 
 
 class ConvLSTM(nn.Module):
@@ -116,13 +131,15 @@ class ConvLSTM(nn.Module):
     @nn.compact
     def __call__(
         self, state: jax.Array | tuple[jax.Array, jax.Array], x: jax.Array | Sequence[jax.Array],
-        gate_biases: Sequence[jax.Array] | None = None,
+        gate_biases: Sequence[jax.Array] | None = None, constant_inputs: int = 0,
     ) -> tuple[jax.Array, jax.Array]:
         c, h = state if isinstance(state, tuple) else (state, state)
         x = input_parts(x)
+        constant = constant_parts(x, constant_inputs)
 
         def gate(name, index):
-            pre_activation = conv(h.shape[-1], kernel_size=self.kernel_size, dtype=self.dtype, name=name)(h, *x)
+            gate_conv = conv(h.shape[-1], kernel_size=self.kernel_size, dtype=self.dtype, name=name)
+            pre_activation = gate_conv(h, *x, constant=constant)
             return pre_activation if gate_biases is None else pre_activation + gate_biases[index]
 
         forget = nn.sigmoid(gate("conv_ft", 1))
@@ -168,9 +185,11 @@ class SelectiveRecurrentUnit(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, state, x: jax.Array | Sequence[jax.Array], attention: jax.Array | None = None):
-        small = make_cell(self.small_cell, self.small_kernel_size, self.dtype, "small_gru")(state, x)
-        large = make_cell(self.large_cell, self.large_kernel_size, self.dtype, "large_gru")(state, x)
+    def __call__(
+        self, state, x: jax.Array | Sequence[jax.Array], attention: jax.Array | None = None, constant_inputs: int = 0,
+    ):
+        small = make_cell(self.small_cell, self.small_kernel_size, self.dtype, "small_gru")(state, x, None, constant_inputs)
+        large = make_cell(self.large_cell, self.large_kernel_size, self.dtype, "large_gru")(state, x, None, constant_inputs)
         return fuse(self.fusion, small, large, attention)
 
 

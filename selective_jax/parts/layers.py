@@ -39,6 +39,7 @@ WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Wi
 WINOGRAD_MAX_INPUT_BYTES = 64 * 2**20  # its transformed input takes four times its input
 _WINOGRAD = contextvars.ContextVar("winograd_convolutions", default=None)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
+LOOP_INVARIANTS = "loop_invariants"  # the collection of the convs of loop-invariant inputs (Conv2d)
 # XLA:CPU compiles convolutions to Eigen's kernels instead of its default YNNPACK fusions.
 _EIGEN_CONVOLUTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 EIGEN_FORWARD_MIN_PIXELS = 384 * 512  # the smallest forward measured faster with them
@@ -124,14 +125,45 @@ class Conv2d(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, *inputs: jax.Array) -> jax.Array:
-        """The conv of ``inputs`` concatenated along their channels (one input: the conv of it)."""
+    def __call__(self, *inputs: jax.Array, constant: Sequence[bool] = ()) -> jax.Array:
+        """The conv of ``inputs`` concatenated along their channels (one input: the conv of it).
+
+        ``constant``: per input, whether it is the same in every iteration of the loop
+        that calls this conv (a recurrent cell's context). Where the
+        :data:`LOOP_INVARIANTS` collection is mutable, the conv of those inputs (with the
+        bias) is computed and stored there; where it holds that conv, it is read from
+        there and only the other inputs are convolved (``refinement.py`` computes it once
+        before the iterations). Elsewhere ``constant`` changes nothing."""
         if not inputs or any(x.ndim != 4 for x in inputs):
             raise ValueError(f"Conv2d takes (batch, height, width, channels) maps, got shapes {[x.shape for x in inputs]}")
         if len({x.shape[:-1] for x in inputs}) != 1:
             raise ValueError(f"Conv2d concatenates maps of one size, got shapes {[x.shape for x in inputs]}")
+        if constant and len(constant) != len(inputs):
+            raise ValueError(f"constant names {len(constant)} inputs, the conv takes {len(inputs)}")
         inputs = [x.astype(self.dtype) for x in inputs]
         kernel, bias = _kernel_and_bias(self, sum(x.shape[-1] for x in inputs))
+        hoisted = any(constant) and not self.is_initializing() and (
+            self.has_variable(LOOP_INVARIANTS, "output") or self.is_mutable_collection(LOOP_INVARIANTS)
+        )
+        if not hoisted:
+            return self._conv(inputs, kernel, bias)
+        starts = np.cumsum([0] + [x.shape[-1] for x in inputs])
+        rows = [kernel[:, :, start:stop] for start, stop in zip(starts[:-1], starts[1:])]
+
+        def conv_of(which):
+            chosen = [i for i, fixed in enumerate(constant) if fixed == which]
+            return [inputs[i] for i in chosen], jnp.concatenate([rows[i] for i in chosen], axis=2)
+
+        if self.has_variable(LOOP_INVARIANTS, "output"):
+            fixed = self.get_variable(LOOP_INVARIANTS, "output")
+        else:
+            fixed = self._conv(*conv_of(True), bias)
+            self.put_variable(LOOP_INVARIANTS, "output", fixed)
+        if all(constant):
+            return fixed
+        return map_rows(jnp.add, self._conv(*conv_of(False), None), fixed)
+
+    def _conv(self, inputs, kernel, bias):
         padding = [(p, p) for p in self.padding]
         if len(inputs) == 1:
             return conv2d(inputs[0], kernel, self.strides, padding, self.dilation, bias=bias)

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from selective_jax.parts.context import RecurrentContext
-from selective_jax.parts.layers import Dtype, prefer_tap_kernel_gradients, winograd_convolutions
+from selective_jax.parts.layers import LOOP_INVARIANTS, Dtype, prefer_tap_kernel_gradients, winograd_convolutions
 from selective_jax.parts.update import MultiLevelUpdateBlock, UpdateBlockSpec
 
 
@@ -73,8 +73,8 @@ class _FunctionalScan:
     variables: the same parameters (at the step's path, where nn.scan keeps them too),
     no lifted transform. Initialisation calls the bound step once to build them."""
 
-    def __init__(self, step: nn.Module, length: int, remat: bool, unroll: bool):
-        self.step, self.length, self.remat, self.unroll = step, length, remat, unroll
+    def __init__(self, step: nn.Module, length: int, remat: bool, unroll: bool, hoist: bool = False):
+        self.step, self.length, self.remat, self.unroll, self.hoist = step, length, remat, unroll, hoist
 
     def __call__(self, carry, *broadcast):
         first = None
@@ -86,6 +86,10 @@ class _FunctionalScan:
                 return carry, None if first is None else jax.tree_util.tree_map(lambda x: x[None], first)
         variables = {name: tree for name, tree in self.step.variables.items() if name != "intermediates"}
         unbound = self.step.clone(parent=None, name=None)
+        if self.hoist and not self.step.is_initializing():
+            # One step traced only for what it stores: the rest of it is dead code.
+            _, invariants = unbound.apply(variables, carry, *broadcast, last[0], mutable=[LOOP_INVARIANTS])
+            variables = {**variables, **invariants}
 
         def body(carry, is_last):
             return unbound.apply(variables, carry, *broadcast, is_last)
@@ -109,10 +113,15 @@ def refinement_scan(config, iters: int) -> Callable[..., Callable]:
     ``(carry, context, volume) -> (carry, per-iteration outputs)``. With
     ``config.iteration_lowering`` "lax_scan" it is a ``jax.lax.scan`` over the step
     applied to its variables (:class:`_FunctionalScan`): the same parameter tree and
-    outputs, remat and unrolling alike, but the steps' intermediates are not collected."""
-    if config.iteration_lowering == "lax_scan":
+    outputs, remat and unrolling alike, but the steps' intermediates are not collected.
+    ``config.hoist_context_convs`` takes that form too, and computes the convs of the
+    context, the input every iteration shares, once before the iterations: a step is
+    traced with :data:`~selective_jax.parts.layers.LOOP_INVARIANTS` mutable for what its
+    gate convs store there (``layers.Conv2d``), and the iterations read it."""
+    if config.iteration_lowering == "lax_scan" or config.hoist_context_convs:
         return lambda *args, **kwargs: _FunctionalScan(
-            RefinementStep(*args, **kwargs), iters, config.remat, bool(config.unroll_iterations)
+            RefinementStep(*args, **kwargs), iters, config.remat, bool(config.unroll_iterations),
+            bool(config.hoist_context_convs),
         )
     step = RefinementStep
     if config.remat:

@@ -11,7 +11,9 @@ of the pooled finer state. The finest hidden state then gives the disparity resi
 official code, to balance gradients) or IGEV's 32 mask features.
 
 A level's state is its hidden state, or ``(cell, hidden)`` for LSTM units that carry
-their cell state (see :class:`~selective_jax.parts.cells.ConvLSTM`).
+their cell state (see :class:`~selective_jax.parts.cells.ConvLSTM`). The context is the
+one input every iteration shares: the units' gate convs are told so (``constant_inputs``),
+and may take its conv from before the iterations (``layers.Conv2d``).
 """
 
 from __future__ import annotations
@@ -171,7 +173,7 @@ class MultiLevelUpdateBlock(nn.Module):
                 side = None if context.attention is None else context.attention[level]
             else:
                 side = None if context.gate_biases is None else context.gate_biases[level]
-            state = units[level](net[level], x, side)
+            state = units[level](net[level], x, side, constant_inputs=len(own))
             if isinstance(state, tuple):
                 self.sow("intermediates", f"cell{level}", state[0])
                 self.sow("intermediates", f"hidden{level}", state[1])

@@ -178,11 +178,15 @@ def step_taps_min_macs(n_devices: int) -> int:
 
 def training_model_config(model_config: Any) -> Any:
     """The architecture the training step compiles: ``unroll_iterations=None`` resolved
-    for the backend (unrolled on CPU, whose rolled-loop convolution gradients are slow;
-    see ``IterativeConfig``). The same parameters and arithmetic either way."""
+    for the backend (unrolled on CPU, whose rolled-loop convolution gradients are slow),
+    ``hoist_context_convs=None`` to True (see ``IterativeConfig``). The same parameters
+    and arithmetic either way, summed in another order."""
+    resolved = {}
     if model_config.unroll_iterations is None:
-        return dataclasses.replace(model_config, unroll_iterations=jax.default_backend() == "cpu")
-    return model_config
+        resolved["unroll_iterations"] = jax.default_backend() == "cpu"
+    if model_config.hoist_context_convs is None:
+        resolved["hoist_context_convs"] = True
+    return dataclasses.replace(model_config, **resolved)
 
 
 @dataclasses.dataclass

@@ -36,9 +36,9 @@ CORRUPT_FOLDER = "corrupt_checkpoints"
 # Keys (and key prefixes) that change how a run is carried out, not what it learns.
 RUN_SETTINGS = ("log_every", "checkpoint_every", "keep_checkpoints", "eval_every", "allow_changes",
                 "data.worker_count", "data.roots", "validation.root", "arch.remat", "arch.unroll_iterations",
-                "arch.iteration_lowering", "arch.conv3d_lowering")
+                "arch.iteration_lowering", "arch.hoist_context_convs", "arch.conv3d_lowering")
 # Architecture options that change no weight: compared as recipe (dtype) or run settings.
-_NOT_ARCHITECTURE = ("dtype", "remat", "unroll_iterations", "iteration_lowering", "conv3d_lowering")
+_NOT_ARCHITECTURE = ("dtype", "remat", "unroll_iterations", "iteration_lowering", "hoist_context_convs", "conv3d_lowering")
 _POSITIVE = ("num_steps", "batch_size", "train_iters", "valid_iters", "log_every", "checkpoint_every",
              "keep_checkpoints")
 
