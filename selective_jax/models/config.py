@@ -111,13 +111,14 @@ class IterativeConfig:
         traces with a patched ``jnp.shape`` that nn.scan cannot take, and converts a
         ``lax.scan`` to one ONNX ``Loop`` (``selective_jax.export``).
       hoist_context_convs: compute the recurrent units' gate convs of the context (the
-        input every iteration shares) once before the iterations, as a "lax_scan"
-        (True); in every iteration, as the official code (False); or None: True in the
-        training step, False elsewhere. Differentiated, the iterations' gradients of
-        that conv are summed into one input and one kernel gradient instead of one of
-        each per iteration (the context is a quarter to a third of a gate's input); a
-        forward would keep those convs alive through the loop (Selective-IGEV at full
-        resolution: about 1.4 GB more).
+        input every iteration shares) once before the iterations (True; the iterations
+        are then traced as with "lax_scan"); in every iteration, as the official code
+        (False); or None: True in the training step, False elsewhere. Differentiated,
+        the iterations' gradients of those convs are summed into one input and one
+        kernel gradient each instead of one per iteration (the context is a quarter to
+        a third of a gate's input); a forward would keep them alive through the loop
+        (Selective-IGEV at full resolution: 3 gates x 2 branches of 128-channel maps
+        per level, about 1.4 GB).
     """
 
 

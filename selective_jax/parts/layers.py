@@ -130,8 +130,8 @@ class Conv2d(nn.Module):
 
         ``constant``: per input, whether it is the same in every iteration of the loop
         that calls this conv (a recurrent cell's context). Where the
-        :data:`LOOP_INVARIANTS` collection is mutable, the conv of those inputs (with the
-        bias) is computed and stored there; where it holds that conv, it is read from
+        :data:`LOOP_INVARIANTS` collection is mutable (not in initialisation), the conv of
+        those inputs (with the bias) is computed and stored there; where it holds that conv, it is read from
         there and only the other inputs are convolved (``refinement.py`` computes it once
         before the iterations). Elsewhere ``constant`` changes nothing."""
         if not inputs or any(x.ndim != 4 for x in inputs):

@@ -10,7 +10,9 @@ shared parameters; the state is cut from the gradient at the start of each one, 
 official ``coords1.detach()`` / ``disp.detach()``. ``config.iteration_lowering``
 "lax_scan" runs the same step as a plain ``jax.lax.scan`` over its variables instead (the
 same parameters and outputs), for tracers that Flax's lifted scan does not take (the ONNX
-export: jax2onnx patches ``jnp.shape``, which nn.scan needs concrete).
+export: jax2onnx patches ``jnp.shape``, which nn.scan needs concrete), and for the training
+step, which computes the recurrent units' convs of the context once before the iterations
+(``config.hoist_context_convs``).
 """
 
 from __future__ import annotations
@@ -71,7 +73,9 @@ class _FunctionalScan:
     """nn.scan's calling convention, ``(carry, *broadcast) -> (carry, stacked outputs)``,
     as a ``jax.lax.scan`` whose body applies the step, unbound, to the bound step's
     variables: the same parameters (at the step's path, where nn.scan keeps them too),
-    no lifted transform. Initialisation calls the bound step once to build them."""
+    no lifted transform. Initialisation calls the bound step once to build them.
+    ``hoist``: a step is first traced for the convs of loop-invariant inputs it stores in
+    :data:`~selective_jax.parts.layers.LOOP_INVARIANTS`, which the iterations then read."""
 
     def __init__(self, step: nn.Module, length: int, remat: bool, unroll: bool, hoist: bool = False):
         self.step, self.length, self.remat, self.unroll, self.hoist = step, length, remat, unroll, hoist
