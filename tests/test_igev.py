@@ -19,7 +19,7 @@ from selective_jax.models.config import IGEVConfig
 from selective_jax.models.igev import IGEVStereo
 from selective_jax.models.registry import get_model_spec
 from selective_jax.parts.aggregation import group_correlation_volume
-from selective_jax.parts.conv_blocks import BatchNorm3d, ConvTranspose
+from selective_jax.parts.conv_blocks import BatchNorm3d, Conv2x, ConvTranspose
 from selective_jax.parts.correlation import lookup_row
 from selective_jax.parts.geometry import lookup_disparity_axis
 from selective_jax.parts.layers import CONV3D_LOWERINGS, conv, conv3d
@@ -253,6 +253,24 @@ def test_depthwise_conv_is_the_grouped_convolution():
             dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=shape[-1],
         )
         np.testing.assert_allclose(np.asarray(layer.apply(variables, x)), np.asarray(grouped), atol=1e-5)
+
+
+def test_conv2x_of_several_maps_is_each_maps_with_the_skips_share_computed_once():
+    """Every iteration's upsampling merges with one stem (IGEV's ``spx_2_gru``): given the
+    maps as a list, Conv2x returns each one's result, the merging conv split into each
+    map's share and the skip's, computed once (no conv of the concatenation)."""
+    rng = np.random.default_rng(0)
+    maps = [jnp.asarray(rng.standard_normal((1, 4, 6, 16)), jnp.float32) for _ in range(3)]
+    skip = jnp.asarray(rng.standard_normal((1, 8, 12, 4)), jnp.float32)
+    layer = Conv2x(8, "batch")
+    variables = layer.init(jax.random.PRNGKey(0), maps[0], skip)
+    together = layer.apply(variables, maps, skip)
+    for m, out in zip(maps, together):
+        np.testing.assert_allclose(out, layer.apply(variables, m, skip), rtol=1e-5, atol=2e-6)  # float32 sums
+    jaxpr = jax.make_jaxpr(lambda maps: layer.apply(variables, maps, skip))(maps).jaxpr
+    kernels = [e.invars[1].aval.shape for e in jaxpr.eqns if e.primitive.name == "conv_general_dilated"]
+    merging = sorted(shape[2] for shape in kernels if shape[-1] == 16)  # 2 x 8 output channels
+    assert merging == [4, 8, 8, 8]  # the skip's 4 channels once, each map's 8
 
 
 @pytest.mark.parametrize("lowering", CONV3D_LOWERINGS[1:])

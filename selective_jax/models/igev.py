@@ -167,24 +167,25 @@ class IGEVStereo(nn.Module):
         spx_2_gru = Conv2x(32, "batch", dtype, name="spx_2_gru")
         spx_gru = conv_transpose(9, dtype=dtype, name="spx_gru_0")
 
-        def upsample(disp, mask_feat, stem):
-            weights = jax.nn.softmax(spx_gru(spx_2_gru(mask_feat, stem)).astype(real), axis=-1)
+        def upsample(disp, merged):
+            weights = jax.nn.softmax(spx_gru(merged).astype(real), axis=-1)
             return context_upsample(disp, weights, FEATURE_FACTOR)
 
         if test_mode:
-            return upsample(disp, mask_feat, stem_2x)
+            return upsample(disp, spx_2_gru(mask_feat, stem_2x))
         disps, mask_feats = per_iteration
         if cfg.unroll_iterations:
             # Unrolled iterations (the CPU training step) upsample one by one: XLA:CPU's
-            # convolutions run a batch of these maps 2-3x slower per map than one map.
-            disp_preds = jnp.stack([upsample(d, m, stem_2x) for d, m in zip(disps, mask_feats)])
+            # convolutions run a batch of these maps 2-3x slower per map than one map. The
+            # stem's share of the merging conv is computed once.
+            merged = spx_2_gru(list(mask_feats), stem_2x)
+            disp_preds = jnp.stack([upsample(d, m) for d, m in zip(disps, merged)])
         else:
             # All iterations in one batch: (iters, B, ...) -> (iters * B, ...).
-            disp_preds = upsample(
-                disps.reshape(iters * batch, height, width),
-                mask_feats.reshape(iters * batch, height, width, block.mask_channels),
-                jnp.tile(stem_2x, (iters, 1, 1, 1)),
-            ).reshape(iters, batch, *image1.shape[1:3])
+            merged = spx_2_gru(
+                mask_feats.reshape(iters * batch, height, width, block.mask_channels), jnp.tile(stem_2x, (iters, 1, 1, 1))
+            )
+            disp_preds = upsample(disps.reshape(iters * batch, height, width), merged).reshape(iters, batch, *image1.shape[1:3])
         return {
             "disp_preds": disp_preds,
             "init_disp": context_upsample(init_disp, init_weights, FEATURE_FACTOR),

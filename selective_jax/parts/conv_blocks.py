@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+from typing import Sequence
 
 import flax.linen as nn
 import jax
@@ -291,7 +292,9 @@ class BasicConv(nn.Module):
     conv3d_lowering: str = "auto"
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(self, x: jax.Array | Sequence, train: bool = False):
+        """``x``: a map, or a 2D conv's inputs (``layers.Conv2d``: concatenated; one may be a
+        sequence of maps, and the result is then a list)."""
         if self.norm not in NORMS:
             raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
         options = dict(kernel_size=self.kernel_size, stride=self.stride, padding=self.padding, use_bias=False,
@@ -299,17 +302,21 @@ class BasicConv(nn.Module):
         if self.deconv:
             x = conv_transpose(self.features, **options)(x)
         else:
-            x = conv(self.features, **options, dilation=self.dilation)(x)
-        if self.norm == "instance":
-            x = instance_norm(x)
-        elif self.norm == "batch" and self.ndim == 3:
-            slope = self.negative_slope if self.activation else None
-            return BatchNorm3d(self.dtype, name="bn")(x, train, negative_slope=slope)  # one pass over a volume
-        elif self.norm == "batch":
-            x = frozen_batch_norm(dtype=self.dtype, name="bn")(x)
-        if self.activation:
-            x = nn.leaky_relu(x, self.negative_slope)
-        return x
+            x = conv(self.features, **options, dilation=self.dilation)(*((x,) if isinstance(x, jax.Array) else x))
+        if self.norm == "batch":
+            norm = BatchNorm3d(self.dtype, name="bn") if self.ndim == 3 else frozen_batch_norm(dtype=self.dtype, name="bn")
+
+        def finish(x):
+            if self.norm == "instance":
+                x = instance_norm(x)
+            elif self.norm == "batch" and self.ndim == 3:
+                slope = self.negative_slope if self.activation else None
+                return norm(x, train, negative_slope=slope)  # one pass over a volume
+            elif self.norm == "batch":
+                x = norm(x)
+            return nn.leaky_relu(x, self.negative_slope) if self.activation else x
+
+        return [finish(y) for y in x] if isinstance(x, list) else finish(x)
 
 
 class Conv2x(nn.Module):
@@ -327,14 +334,21 @@ class Conv2x(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, skip: jax.Array) -> jax.Array:
-        x = BasicConv(
+    def __call__(self, x: jax.Array | Sequence[jax.Array], skip: jax.Array):
+        """``x``: a map, or a sequence of maps each merged with ``skip`` (a list then: the
+        skip's share of the merging conv is computed once)."""
+        upsample = BasicConv(
             self.features, kernel_size=4, stride=2, padding=1, norm=self.norm, deconv=True, dtype=self.dtype, name="conv1"
-        )(x)
-        if x.shape[1:3] != skip.shape[1:3]:
-            x = resize_nearest(x, skip.shape[1:3])
-        x = jnp.concatenate([x, skip], axis=-1)
-        return BasicConv(2 * self.features, kernel_size=3, padding=1, norm=self.norm, dtype=self.dtype, name="conv2")(x)
+        )
+
+        def upsampled(x):
+            x = upsample(x)
+            return resize_nearest(x, skip.shape[1:3]) if x.shape[1:3] != skip.shape[1:3] else x
+
+        merge = BasicConv(2 * self.features, kernel_size=3, padding=1, norm=self.norm, dtype=self.dtype, name="conv2")
+        if isinstance(x, jax.Array):
+            return merge(jnp.concatenate([upsampled(x), skip], axis=-1))
+        return merge(([upsampled(m) for m in x], skip))
 
 
 class FeatureAttention(nn.Module):

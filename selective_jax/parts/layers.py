@@ -125,49 +125,69 @@ class Conv2d(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, *inputs: jax.Array, constant: Sequence[bool] = ()) -> jax.Array:
+    def __call__(self, *inputs: jax.Array | Sequence[jax.Array], constant: Sequence[bool] = ()):
         """The conv of ``inputs`` concatenated along their channels (one input: the conv of it).
 
-        ``constant``: per input, whether it is the same in every iteration of the loop
-        that calls this conv (a recurrent cell's context). Where the
-        :data:`LOOP_INVARIANTS` collection is mutable (not in initialisation), the conv of
-        those inputs (with the bias) is computed and stored there; where it holds that conv, it is read from
-        there and only the other inputs are convolved (``refinement.py`` computes it once
-        before the iterations). Elsewhere ``constant`` changes nothing."""
-        if not inputs or any(x.ndim != 4 for x in inputs):
-            raise ValueError(f"Conv2d takes (batch, height, width, channels) maps, got shapes {[x.shape for x in inputs]}")
-        if len({x.shape[:-1] for x in inputs}) != 1:
-            raise ValueError(f"Conv2d concatenates maps of one size, got shapes {[x.shape for x in inputs]}")
+        One input may be a sequence of maps: then a list, each map's conv with the other
+        inputs, whose share (with the bias) is computed once (IGEV's upsampling of every
+        iteration's prediction, merged with one stem). ``constant``: per input, whether
+        it is the same in every iteration of the loop that calls this conv (a recurrent
+        cell's context). Where the :data:`LOOP_INVARIANTS` collection is mutable (not in
+        initialisation), the conv of those inputs (with the bias) is computed and stored
+        there; where it holds that conv, it is read from there and only the other inputs
+        are convolved (``refinement.py`` computes it once before the iterations).
+        Elsewhere ``constant`` changes nothing."""
+        each = [i for i, x in enumerate(inputs) if not isinstance(x, jax.Array)]
+        if len(each) > 1 or (each and any(constant)):
+            raise ValueError("Conv2d takes one sequence of maps at most, and no constant inputs beside it")
+        shapes = [x.shape if isinstance(x, jax.Array) else [m.shape for m in x] for x in inputs]
+        maps = [m for x in inputs for m in ([x] if isinstance(x, jax.Array) else x)]
+        if not inputs or not maps or any(x.ndim != 4 for x in maps):
+            raise ValueError(f"Conv2d takes (batch, height, width, channels) maps, got shapes {shapes}")
+        if len({x.shape[:-1] for x in maps}) != 1 or (each and len({m.shape for m in inputs[each[0]]}) != 1):
+            raise ValueError(f"Conv2d concatenates maps of one size, got shapes {shapes}")
         if constant and len(constant) != len(inputs):
             raise ValueError(f"constant names {len(constant)} inputs, the conv takes {len(inputs)}")
-        inputs = [x.astype(self.dtype) for x in inputs]
-        kernel, bias = _kernel_and_bias(self, sum(x.shape[-1] for x in inputs))
+        channels = [(x if isinstance(x, jax.Array) else x[0]).shape[-1] for x in inputs]
+        kernel, bias = _kernel_and_bias(self, sum(channels))
+        if each:
+            shared = tuple(i != each[0] for i in range(len(inputs)))
+            rows = _kernel_rows(kernel, channels)
+            fixed = self._conv(*_part(inputs, rows, shared, True, self.dtype), bias)
+            return [map_rows(jnp.add, self._conv([m.astype(self.dtype)], rows[each[0]], None), fixed)
+                    for m in inputs[each[0]]]
         hoisted = any(constant) and not self.is_initializing() and (
             self.has_variable(LOOP_INVARIANTS, "output") or self.is_mutable_collection(LOOP_INVARIANTS)
         )
         if not hoisted:
-            return self._conv(inputs, kernel, bias)
-        starts = np.cumsum([0] + [x.shape[-1] for x in inputs])
-        rows = [kernel[:, :, start:stop] for start, stop in zip(starts[:-1], starts[1:])]
-
-        def conv_of(which):
-            chosen = [i for i, fixed in enumerate(constant) if fixed == which]
-            return [inputs[i] for i in chosen], jnp.concatenate([rows[i] for i in chosen], axis=2)
-
+            return self._conv([x.astype(self.dtype) for x in inputs], kernel, bias)
+        rows = _kernel_rows(kernel, channels)
         if self.has_variable(LOOP_INVARIANTS, "output"):
             fixed = self.get_variable(LOOP_INVARIANTS, "output")
         else:
-            fixed = self._conv(*conv_of(True), bias)
+            fixed = self._conv(*_part(inputs, rows, constant, True, self.dtype), bias)
             self.put_variable(LOOP_INVARIANTS, "output", fixed)
         if all(constant):
             return fixed
-        return map_rows(jnp.add, self._conv(*conv_of(False), None), fixed)
+        return map_rows(jnp.add, self._conv(*_part(inputs, rows, constant, False, self.dtype), None), fixed)
 
     def _conv(self, inputs, kernel, bias):
         padding = [(p, p) for p in self.padding]
         if len(inputs) == 1:
             return conv2d(inputs[0], kernel, self.strides, padding, self.dilation, bias=bias)
         return conv2d_of_concatenated(inputs, kernel, self.strides, padding, self.dilation, bias=bias)
+
+
+def _kernel_rows(kernel: jax.Array, channels: Sequence[int]) -> list[jax.Array]:
+    """A kernel's input rows, split by the channels of the inputs they take."""
+    starts = np.cumsum([0, *channels])
+    return [kernel[:, :, start:stop] for start, stop in zip(starts[:-1], starts[1:])]
+
+
+def _part(inputs, rows, flags, which: bool, dtype):
+    """The inputs whose flag is ``which`` (in ``dtype``) and their kernel rows, side by side."""
+    chosen = [i for i, flag in enumerate(flags) if flag == which]
+    return [inputs[i].astype(dtype) for i in chosen], jnp.concatenate([rows[i] for i in chosen], axis=2)
 
 
 def _kernel_and_bias(module: nn.Module, in_channels: int) -> tuple[jax.Array, jax.Array | None]:
