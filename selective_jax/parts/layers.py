@@ -318,11 +318,9 @@ def _conv2d_by_parts(inputs, kernel, bias, strides, padding, dilation):
     The kernel rows of every input after the first depend on the sum so far (:func:`after`):
     one partial output is alive at a time, and inside a loop a constant input's conv (the
     context's) is not hoisted out of it, its output alive across the loop."""
-    total, start = None, 0
-    for x in inputs:
-        part = kernel[:, :, start:start + x.shape[-1]]
+    total = None
+    for x, part in zip(inputs, _kernel_rows(kernel, [x.shape[-1] for x in inputs])):
         part = part if total is None else after(part, total)
-        start += x.shape[-1]
         y = _whole_conv2d(x, part, strides, padding, dilation)(x, part, None)
         total = y if total is None else map_rows(jnp.add, total, y)
     return total if bias is None else map_rows(jnp.add, total, bias.reshape(1, 1, 1, -1))
