@@ -32,6 +32,7 @@ import numpy as np
 
 from selective_jax.convert import load_checkpoint
 from selective_jax.errors import CheckpointError, ConfigError, UserError
+from selective_jax.models.config import compute_dtype
 from selective_jax.models.registry import ModelSpec, get_model_spec
 from selective_jax.parts import layers
 
@@ -198,7 +199,7 @@ class Forward:
 
     Inputs are images in [0, 255] whose size is a multiple of ``multiple``; the weights
     are an argument, so changing them (training's validation) compiles nothing new. On
-    CPU, from 384x512, the convolutions are Eigen's (:func:`~selective_jax.parts.layers.forward_compiler_options`).
+    CPU, from 384x512, a float32 forward's convolutions are Eigen's (:func:`~selective_jax.parts.layers.forward_compiler_options`).
     In a sweep, a final refinement (DLNR) applies to the largest count only, as a
     test-mode forward of that count; the smaller counts are the unrefined iterations.
     """
@@ -265,7 +266,7 @@ class Forward:
         image = jax.ShapeDtypeStruct(tuple(shape), dtype)
         start = time.perf_counter()
         lowered = jax.jit(self._apply).lower(variables, image, image)
-        options = layers.forward_compiler_options(*shape[1:3])
+        options = layers.forward_compiler_options(*shape[1:3], compute_dtype(self.config.dtype))
         self._compiled[self._key(shape, dtype)] = lowered.compile(compiler_options=options)
         self.compile_seconds["x".join(map(str, shape[1:3]))] = time.perf_counter() - start
         release_freed_host_memory()

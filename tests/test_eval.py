@@ -4,6 +4,7 @@ and swept forward, and ``eval.py`` end to end on a tiny tree of every dataset la
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -281,16 +282,21 @@ def test_sweep_forward_pads_crops_and_matches_separate_runs():
                                separate[2], atol=1e-3)
 
 
-def test_the_forward_compiles_large_images_with_eigen_convolutions_small_ones_with_ynnpack():
+def test_the_forward_compiles_large_float32_images_with_eigen_convolutions_the_rest_with_ynnpack():
+    """Float32 from 384x512: Eigen's convolutions; smaller, or in bfloat16 (whose iterations'
+    convs are YNNPACK products of bfloat16), XLA:CPU's default YNNPACK fusions."""
     spec = get_model_spec("selective_raft")
     variables = spec.init(TINY_RAFT)
-    forward = Forward(spec, TINY_RAFT, 1)
     small, large = (1, 64, 96, 3), (1, 384, 512, 3)
-    for shape in (small, large):
-        forward.compile(variables, shape)
-    program = {shape: forward._compiled[forward._key(shape, np.uint8)].as_text() for shape in (small, large)}
-    assert "ynn_fusion" in program[small]  # XLA:CPU's default: the convolutions are YNNPACK fusions
-    assert "ynn_fusion" not in program[large] and " convolution(" in program[large]
+    program = {}
+    for dtype, shapes in (("float32", (small, large)), ("bfloat16", (large,))):
+        forward = Forward(spec, dataclasses.replace(TINY_RAFT, dtype=dtype), 1)
+        for shape in shapes:
+            forward.compile(variables, shape)
+            program[dtype, shape] = forward._compiled[forward._key(shape, np.uint8)].as_text()
+    assert "ynn_fusion" in program["float32", small]  # XLA:CPU's default: the convolutions are YNNPACK fusions
+    assert "ynn_fusion" not in program["float32", large] and " convolution(" in program["float32", large]
+    assert "ynn_fusion" in program["bfloat16", large]
 
 
 # ---------------------------------------------------------------------- end to end

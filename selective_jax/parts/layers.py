@@ -37,6 +37,7 @@ STEP_TAPS_MIN_MACS = 2**24  # kernel-gradient multiply-adds from which a one-dev
 _TAPS_MIN_MACS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=None)
 WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one
 WINOGRAD_MAX_INPUT_BYTES = 64 * 2**20  # its transformed input takes four times its input
+TAP_PRODUCT_MIN_CHANNELS = 32  # input channels from which a CPU bfloat16 conv goes by tap products
 _WINOGRAD = contextvars.ContextVar("winograd_convolutions", default=None)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 LOOP_INVARIANTS = "loop_invariants"  # the collection of the convs of loop-invariant inputs (Conv2d)
@@ -52,8 +53,11 @@ def eigen_convolutions() -> dict[str, str] | None:
     return _EIGEN_CONVOLUTIONS if jax.default_backend() == "cpu" else None
 
 
-def forward_compiler_options(height: int, width: int) -> dict[str, str] | None:
-    """A forward program's options for (padded) images of ``height`` x ``width``:
+def forward_compiler_options(height: int, width: int, dtype: Dtype = jnp.float32) -> dict[str, str] | None:
+    """A forward program's options for (padded) images of ``height`` x ``width`` computed
+    in ``dtype``: a bfloat16 forward keeps XLA's defaults, whose YNNPACK matrix products
+    take bfloat16 (:func:`tap_products_apply`; Eigen's convert them to float32: a bfloat16
+    12288x3456 by 3456x128 product 48 against 202 ms on a Zen 4 VM). A float32 forward takes
     :func:`eigen_convolutions` from ``EIGEN_FORWARD_MIN_PIXELS``, where they ran faster on
     the 2-core VMs (Selective-RAFT's forward at 384x512, 32 iterations, 18.0 -> 15.5 s;
     Selective-IGEV's 14.9 -> 13.3 s; Selective-IGEV at full resolution 260 -> 150 s, peak
@@ -63,6 +67,8 @@ def forward_compiler_options(height: int, width: int) -> dict[str, str] | None:
     iterations (Selective-IGEV: 36.1 and 30.3 s against 30.7 and 32.8 s) and Eigen's lost
     at 22 (82.6 s, peak 17.70 GiB against 104.1 s, 18.48 GiB, one process each), and
     IGEV-Stereo's float32 gradient parity holds with YNNPACK's only (``parity.run_parity``)."""
+    if jnp.dtype(dtype) == jnp.bfloat16:
+        return None
     return eigen_convolutions() if height * width >= EIGEN_FORWARD_MIN_PIXELS else None
 
 
@@ -269,8 +275,9 @@ def conv2d(
     summed over batch and space: the same products summed in another order, accumulated
     in at least float32. ``bias`` (out,), if given, is added to the output. A large
     same-shape conv runs in place (:func:`_conv2d_in_place`); where nothing
-    differentiates it, a CPU gate conv in the refinement iterations is a Winograd one
-    (:func:`winograd_applies`)."""
+    differentiates it, a CPU conv in the refinement iterations is a Winograd one in
+    float32 (:func:`winograd_applies`) and a sum of tap products in bfloat16
+    (:func:`tap_products_apply`)."""
     strides, dilation = tuple(strides), tuple(dilation)
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
     whole = _whole_conv2d(x, kernel, strides, padding, dilation, kernel_gradient)
@@ -279,6 +286,8 @@ def conv2d(
         return where_not_differentiated(whole, functools.partial(_conv2d_in_place, padding=padding, rows=rows))(x, kernel, bias)
     if winograd_applies(x, kernel, strides, padding, dilation):
         return where_not_differentiated(whole, _winograd_conv2d)(x, kernel, bias)
+    if tap_products_apply(x, kernel, strides, padding, dilation):
+        return where_not_differentiated(whole, _conv2d_by_tap_products)(x, kernel, bias)
     return whole(x, kernel, bias)
 
 
@@ -342,11 +351,14 @@ def _pointwise_conv2d(x, kernel, strides, padding):
     matrix products' speed forward and a quarter for the gradients (128 -> 128 at
     80x184: 6.6 against 3.1 ms forward, 30.9 against 7.9 ms for both gradients); in a
     training step the two ran alike, and the step's plan took less memory (Selective-IGEV,
-    22 iterations: 12.54 -> 11.15 GiB)."""
+    22 iterations: 12.54 -> 11.15 GiB). Accumulated in at least float32: XLA:CPU's products
+    of bfloat16 to bfloat16 convert both to float32, its products to float32 take them as
+    they are (on a Zen 4 VM a 12288x1152 by 1152x128 one, 65 against 18 ms)."""
     if any(lo or hi for lo, hi in padding):
         x = _pad_spatial(x, padding)
     x = x[:, ::strides[0], ::strides[1]]
-    return jax.lax.dot_general(x, kernel[0, 0], (((3,), (0,)), ((), ())))
+    accumulate = jnp.promote_types(x.dtype, jnp.float32)
+    return jax.lax.dot_general(x, kernel[0, 0], (((3,), (0,)), ((), ())), preferred_element_type=accumulate).astype(x.dtype)
 
 
 def _whole_conv2d(x, kernel, strides, padding, dilation, kernel_gradient="auto"):
@@ -669,6 +681,53 @@ def _winograd_3x3(x, kernel):
 def _winograd_conv2d(x, kernel, bias):
     y = _winograd_3x3(x, kernel)
     return y if bias is None else y + bias
+
+
+def tap_products_apply(x, kernel, strides, padding, dilation) -> bool:
+    """Whether :func:`conv2d` computes a conv as a sum of tap products
+    (:func:`_conv2d_by_tap_products`) where nothing differentiates it: inside
+    :func:`winograd_convolutions` (the refinement iterations), on CPU, in bfloat16, a
+    stride-1 undilated conv of an odd kernel larger than 1x1, padded to keep its size,
+    with at least ``TAP_PRODUCT_MIN_CHANNELS`` input channels and an input of concrete sizes
+    within ``WINOGRAD_MAX_INPUT_BYTES``. XLA:CPU has no bfloat16 convolution: it converts
+    the input and kernel to float32 and back; its YNNPACK matrix products of bfloat16 to
+    float32 run two to four times as fast as its float32 ones (on a Zen 4 VM with
+    AVX512-BF16, 200-330 against 50-100 GFLOP/s). GPUs and TPUs keep XLA's."""
+    if not _WINOGRAD.get() or jax.default_backend() != "cpu":
+        return False
+    if not has_concrete_sizes(x) or x.dtype != jnp.bfloat16 or kernel.dtype != jnp.bfloat16:
+        return False
+    kh, kw, channels = kernel.shape[:3]
+    return (
+        kh % 2 == 1 and kw % 2 == 1 and kh * kw > 1 and tuple(strides) == (1, 1) and tuple(dilation) == (1, 1)
+        and tuple(padding) == ((kh // 2, kh // 2), (kw // 2, kw // 2))
+        and channels >= TAP_PRODUCT_MIN_CHANNELS and _nbytes(x) <= WINOGRAD_MAX_INPUT_BYTES
+    )
+
+
+def _conv2d_by_tap_products(x, kernel, bias):
+    """A stride-1 conv that keeps the size, as the sum over the kernel's taps (i, j) of a
+    matrix product of the padded input's pixels with that tap, accumulated in float32.
+    Flattened, the padded map's rows are one sequence of pixels: the tap (i, j) of an
+    output pixel p (counted along the padded width) is pixel p + i * width + j there, so
+    each tap's inputs are one contiguous slice, and the columns past the image width are
+    cropped after. One more padded row keeps the last tap's slice inside the map. The
+    same products per output pixel as the direct conv, summed in another order, rounded
+    to bfloat16 once."""
+    batch, height, width, channels = x.shape
+    kh, kw = kernel.shape[:2]
+    row = width + kw - 1
+    flat = jnp.pad(x, ((0, 0), (kh // 2, kh // 2 + 1), (kw // 2, kw // 2), (0, 0))).reshape(batch, -1, channels)
+    pixels = height * row
+    total = None
+    for i, j in np.ndindex(kh, kw):
+        start = i * row + j
+        y = jax.lax.dot_general(flat[:, start:start + pixels], kernel[i, j], (((2,), (0,)), ((), ())),
+                                preferred_element_type=jnp.float32)
+        total = y if total is None else total + y
+    if bias is not None:
+        total = total + bias
+    return total.reshape(batch, height, row, -1)[:, :, :width].astype(x.dtype)
 
 
 def resolve_conv3d_lowering(lowering: str) -> str:
