@@ -595,7 +595,8 @@ _conv2d_tap_gradient.defvjp(_conv2d_tap_gradient_fwd, _conv2d_tap_gradient_bwd)
 
 @contextlib.contextmanager
 def winograd_convolutions(enabled: bool = True) -> Iterator[None]:
-    """Whether convolutions traced inside may be Winograd ones (:func:`winograd_applies`).
+    """Whether convolutions traced inside may be Winograd ones (:func:`winograd_applies`)
+    or, in bfloat16, sums of tap products (:func:`tap_products_apply`).
     The refinement iterations enter it (``refinement.py``: their convolutions run once per
     iteration; an encoder's run once, at sizes where Winograd's transformed input would
     add to the peak memory of a full-resolution forward). Off, it holds inside: every 2D

@@ -32,7 +32,8 @@ from selective_jax.parts.update import MultiLevelUpdateBlock, UpdateBlockSpec
 @contextlib.contextmanager
 def _iteration_convolutions(unroll: bool) -> Iterator[None]:
     """The iterations' trace-time convolution settings: per-tap kernel gradients in a
-    rolled loop, Winograd gate convolutions where nothing differentiates them."""
+    rolled loop, Winograd (float32) or tap-product (bfloat16) convolutions on CPU where
+    nothing differentiates them."""
     with prefer_tap_kernel_gradients(not unroll), winograd_convolutions():
         yield
 
