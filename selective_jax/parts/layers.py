@@ -710,7 +710,7 @@ def _conv2d_by_tap_products(x, kernel, bias):
     """A stride-1 conv that keeps the size, as the sum over the kernel's taps (i, j) of a
     matrix product of the padded input's pixels with that tap, accumulated in float32.
     Flattened, the padded map's rows are one sequence of pixels: the tap (i, j) of an
-    output pixel p (counted along the padded width) is pixel p + i * width + j there, so
+    output pixel p (counted along the padded width w) is pixel p + i * w + j there, so
     each tap's inputs are one contiguous slice, and the columns past the image width are
     cropped after. One more padded row keeps the last tap's slice inside the map. The
     same products per output pixel as the direct conv, summed in another order, rounded
