@@ -622,15 +622,26 @@ def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
     stays XLA's: there Winograd's forward and input gradient gained little and took more
     memory. cuDNN chooses its
     own algorithms, Winograd's among them: GPUs and TPUs keep XLA's."""
+    return (
+        _cpu_iteration_same_conv(x, kernel, strides, padding, dilation, jnp.float32)
+        and kernel.shape[:2] == (3, 3)
+        and kernel.shape[2] >= WINOGRAD_MIN_CHANNELS[0] and kernel.shape[3] >= WINOGRAD_MIN_CHANNELS[1]
+    )
+
+
+def _cpu_iteration_same_conv(x, kernel, strides, padding, dilation, dtype) -> bool:
+    """The conditions the iterations' CPU conv forms share: inside
+    :func:`winograd_convolutions`, on CPU, input and kernel in ``dtype``, concrete sizes, an
+    input within ``WINOGRAD_MAX_INPUT_BYTES``, and a stride-1 undilated conv of an odd
+    kernel padded to keep its size."""
     if not _WINOGRAD.get() or jax.default_backend() != "cpu":
         return False
-    if not has_concrete_sizes(x) or x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
+    if not has_concrete_sizes(x) or x.dtype != dtype or kernel.dtype != dtype:
         return False
+    kh, kw = kernel.shape[:2]
     return (
-        kernel.shape[:2] == (3, 3) and tuple(strides) == (1, 1) and tuple(dilation) == (1, 1)
-        and tuple(padding) == ((1, 1), (1, 1))
-        and kernel.shape[2] >= WINOGRAD_MIN_CHANNELS[0] and kernel.shape[3] >= WINOGRAD_MIN_CHANNELS[1]
-        and _nbytes(x) <= WINOGRAD_MAX_INPUT_BYTES
+        kh % 2 == 1 and kw % 2 == 1 and tuple(strides) == (1, 1) and tuple(dilation) == (1, 1)
+        and tuple(padding) == ((kh // 2, kh // 2), (kw // 2, kw // 2)) and _nbytes(x) <= WINOGRAD_MAX_INPUT_BYTES
     )
 
 
@@ -694,15 +705,9 @@ def tap_products_apply(x, kernel, strides, padding, dilation) -> bool:
     the input and kernel to float32 and back; its YNNPACK matrix products of bfloat16 to
     float32 run two to four times as fast as its float32 ones (on a Zen 4 VM with
     AVX512-BF16, 200-330 against 50-100 GFLOP/s). GPUs and TPUs keep XLA's."""
-    if not _WINOGRAD.get() or jax.default_backend() != "cpu":
-        return False
-    if not has_concrete_sizes(x) or x.dtype != jnp.bfloat16 or kernel.dtype != jnp.bfloat16:
-        return False
-    kh, kw, channels = kernel.shape[:3]
     return (
-        kh % 2 == 1 and kw % 2 == 1 and kh * kw > 1 and tuple(strides) == (1, 1) and tuple(dilation) == (1, 1)
-        and tuple(padding) == ((kh // 2, kh // 2), (kw // 2, kw // 2))
-        and channels >= TAP_PRODUCT_MIN_CHANNELS and _nbytes(x) <= WINOGRAD_MAX_INPUT_BYTES
+        _cpu_iteration_same_conv(x, kernel, strides, padding, dilation, jnp.bfloat16)
+        and kernel.shape[0] * kernel.shape[1] > 1 and kernel.shape[2] >= TAP_PRODUCT_MIN_CHANNELS
     )
 
 
@@ -718,7 +723,7 @@ def _conv2d_by_tap_products(x, kernel, bias):
     batch, height, width, channels = x.shape
     kh, kw = kernel.shape[:2]
     row = width + kw - 1
-    flat = jnp.pad(x, ((0, 0), (kh // 2, kh // 2 + 1), (kw // 2, kw // 2), (0, 0))).reshape(batch, -1, channels)
+    flat = _pad_spatial(x, ((kh // 2, kh // 2 + 1), (kw // 2, kw // 2))).reshape(batch, -1, channels)
     pixels = height * row
     total = None
     for i, j in np.ndindex(kh, kw):
