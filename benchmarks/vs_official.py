@@ -30,7 +30,13 @@ Every measurement runs in its own process, one after the other (``torch.set_num_
 and XLA both get the machine's cores), so that its peak resident memory (getrusage) is
 its own; a failure (out of memory) is reported in its row, and so is a measurement cut off
 after ``--timeout`` seconds (its time as a lower bound). Check ``uptime`` first: on a
-loaded machine every time stretches, and only memory stays comparable.
+loaded machine every time stretches, and only memory stays comparable. ``--rounds N``
+alternates the two sides N times per row (official, port, official, port, ...): a row
+then gives each side's median time and largest peak, and the median of the N rounds' time
+ratios, each round's two processes minutes apart. On a shared VM whose speed moves between
+hours (the 2-core VMs': 30-60 %, and up to 3x for memory-bound work), one round's ratio
+can be off by as much. The ``steal %`` column is the CPU time the hypervisor gave to other
+guests during the row (Linux's /proc/stat), a sign of such a neighbour.
 """
 
 from __future__ import annotations
@@ -248,18 +254,53 @@ def measurement_cell(figures: dict) -> str:
     return f"{figures['seconds']:10.2f} {figures['peak_gib']:6.2f}"
 
 
-def time_ratio(official: dict, port: dict) -> str:
-    if "seconds" not in port or "error" in official:
+def combined(rounds: list[dict]) -> dict:
+    """One side's measurements of a row over the rounds: the first failure or cut-off if
+    any, else the median time (and compile time) and the largest peak."""
+    for figures in rounds:
+        if "seconds" not in figures:
+            return figures
+    figures = {"seconds": statistics.median(f["seconds"] for f in rounds), "peak_gib": max(f["peak_gib"] for f in rounds)}
+    if "compile_s" in rounds[0]:
+        figures["compile_s"] = statistics.median(f["compile_s"] for f in rounds)
+    return figures
+
+
+def round_ratios(official: list[dict], port: list[dict]) -> list[float]:
+    """Each round's port time over the official time, for the rounds both sides completed."""
+    return [p["seconds"] / o["seconds"] for o, p in zip(official, port) if "seconds" in o and "seconds" in p]
+
+
+def time_ratio(official: list[dict], port: list[dict]) -> str:
+    """The median of the rounds' time ratios; against a cut-off official side, a bound."""
+    first, last = combined(official), combined(port)
+    if "seconds" not in last or "error" in first:
         return ""
-    if "timeout" in official:
-        return f"<{port['seconds'] / official['timeout']:.2f}x"
-    return f"{port['seconds'] / official['seconds']:.2f}x"
+    if "timeout" in first:
+        return f"<{last['seconds'] / first['timeout']:.2f}x"
+    return f"{statistics.median(round_ratios(official, port)):.2f}x"
 
 
 def memory_ratio(official: dict, port: dict) -> str:
     if "seconds" not in port or "seconds" not in official:
         return ""
     return f"{port['peak_gib'] / official['peak_gib']:.2f}x"
+
+
+def cpu_ticks() -> tuple[int, int] | None:
+    """(steal, total) CPU ticks since boot from /proc/stat; None where it is not there."""
+    try:
+        with open("/proc/stat") as stat:
+            ticks = [int(value) for value in stat.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    return (ticks[7], sum(ticks)) if len(ticks) == 8 else None
+
+
+def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None) -> str:
+    if before is None or after is None or after[1] == before[1]:
+        return ""
+    return f"{100 * (after[0] - before[0]) / (after[1] - before[1]):.1f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -272,6 +313,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-size", type=int, nargs=2, default=(320, 736), metavar=("H", "W"))
     parser.add_argument("--full-size", type=int, nargs=2, default=(1984, 2880), metavar=("H", "W"))
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="times each row alternates the official and the port processes; the ratio is the rounds' median")
     parser.add_argument("--timeout", type=float, default=1800.0,
                         help="seconds one measurement may take; a slower one is reported as a lower bound")
     parser.add_argument("--child", nargs=3, metavar=("SIDE", "MODEL", "ROW"), help=argparse.SUPPRESS)
@@ -286,6 +329,8 @@ def main(argv: list[str] | None = None) -> int:
             figures = run_port(name, row, height, width, iters, args.repeats, args.corr)
         print(json.dumps(figures))
         return 0
+    if args.rounds < 1:
+        parser.error("--rounds takes a count of 1 or more")
     for name in args.models:
         if not (args.official / OFFICIAL_FOLDER[name] / "core").is_dir():
             parser.error(f"{args.official} has no {OFFICIAL_FOLDER[name]}/core: pass a checkout of Windsrain/Selective-Stereo")
@@ -294,18 +339,28 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} cores, jax {jax.__version__} "
           f"({jax.devices()[0].platform}); times in s (median), peak resident memory in GiB")
     print(f"{'row':<8} {'model':<15} {'size, iters':<14} {'official s':>10} {'GiB':>6} {'port s':>8} {'GiB':>6} "
-          f"{'time ratio':>10} {'memory ratio':>12} {'port compile s':>14}")
+          f"{'time ratio':>10} {'memory ratio':>12} {'port compile s':>14} {'steal %':>7}")
     for row in args.rows:
         for name in args.models:
             height, width, iters = row_shape(row, args)
-            official = measure("official", name, row, args)
             variants = [(row, None)] + ([("full-alt", "alt")] if row == "full" and name == "selective_raft" else [])
-            for label, corr in variants:
-                port = measure("port", name, row, args, corr)
+            before = cpu_ticks()
+            rounds = {"official": [], **{label: [] for label, _ in variants}}
+            for _ in range(args.rounds):
+                rounds["official"].append(measure("official", name, row, args))
+                for label, corr in variants:
+                    rounds[label].append(measure("port", name, row, args, corr))
+            steal = steal_percent(before, cpu_ticks())
+            official = combined(rounds["official"])
+            for label, _ in variants:
+                port = combined(rounds[label])
                 cells = [measurement_cell(figures) for figures in (official, port)]
-                ratios = f"{time_ratio(official, port):>11} {memory_ratio(official, port):>12}"
+                ratios = f"{time_ratio(rounds['official'], rounds[label]):>11} {memory_ratio(official, port):>12}"
                 print(f"{label:<8} {name:<15} {f'{height}x{width}, {iters}':<14} {cells[0]} {cells[1]} "
-                      f"{ratios} {port.get('compile_s', float('nan')):14.1f}", flush=True)
+                      f"{ratios} {port.get('compile_s', float('nan')):14.1f} {steal:>7}", flush=True)
+                if args.rounds > 1:
+                    each = " ".join(f"{ratio:.2f}" for ratio in round_ratios(rounds["official"], rounds[label]))
+                    print(f"    time ratio per round: {each}")
                 for side, figures in (("official", official), ("port", port)):
                     if "error" in figures:
                         print(f"    {side}: {figures['error']}")
