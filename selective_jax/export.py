@@ -47,7 +47,7 @@ from jax import export as jax_export
 from selective_jax import files
 from selective_jax.errors import UserError
 from selective_jax.inference import PAD_MULTIPLE, load_model, pad_to_multiple, padding_multiple, unpad
-from selective_jax.parts.layers import winograd_convolutions
+from selective_jax.parts.layers import cpu_conv_forms
 from selective_jax.predict import read_image
 
 FORMATS = ("stablehlo", "onnx")
@@ -132,7 +132,7 @@ def export_onnx(spec, config, variables, size: tuple[int, int], iters: int, batc
     level = plugin_log.level
     plugin_log.setLevel(logging.ERROR)  # it names every optional plugin whose library (equinox...) is absent
     try:
-        with winograd_convolutions(False):  # onnxruntime's Conv has its own algorithms
+        with cpu_conv_forms(False):  # onnxruntime's Conv has its own algorithms
             proto = to_onnx(forward, [image, image], model_name=spec.name, opset=ONNX_OPSET,
                             input_names=["left", "right"], output_names=["disparity"])
     except Exception as error:  # the converter raises whatever its plugins raise

@@ -336,13 +336,13 @@ def test_cpu_gate_conv_is_winograd_forward_and_xla_differentiated(batch, height,
 
     on_cpu = jax.default_backend() == "cpu"
     assert not layers.winograd_applies(inputs[0], inputs[1], (1, 1), same, (1, 1))  # outside the iterations
-    with layers.winograd_convolutions():
+    with layers.cpu_conv_forms():
         assert layers.winograd_applies(inputs[0], inputs[1], (1, 1), same, (1, 1)) is on_cpu
         assert ("convolution" not in jax.jit(convolve).lower(*inputs).as_text()) is on_cpu
         winograd = jax.jit(lambda *a: convolve(*a))(*inputs)
         y, vjp = jax.vjp(convolve, *inputs)
         grads = vjp(out_grad := jnp.asarray(rng.standard_normal(expected.shape), jnp.float32))
-    with layers.winograd_convolutions(False), layers.winograd_convolutions():  # off holds inside
+    with layers.cpu_conv_forms(False), layers.cpu_conv_forms():  # off holds inside
         direct_forward = jax.jit(lambda *a: convolve(*a))  # a fresh function: jit reuses a trace
         assert "convolution" in direct_forward.lower(*inputs).as_text()
         direct = direct_forward(*inputs)
@@ -386,7 +386,7 @@ def test_cpu_bfloat16_iteration_conv_is_tap_products_forward_and_xla_differentia
     on_cpu = jax.default_backend() == "cpu"
     assert not layers.tap_products_apply(inputs[0], inputs[1], (1, 1), same, (1, 1))  # outside the iterations
     as_float32 = tuple(a.astype(jnp.float32) for a in inputs[:2])
-    with layers.winograd_convolutions():
+    with layers.cpu_conv_forms():
         assert layers.tap_products_apply(inputs[0], inputs[1], (1, 1), same, (1, 1)) is on_cpu
         assert not layers.tap_products_apply(*as_float32, (1, 1), same, (1, 1))
         assert ("convolution" not in jax.jit(convolve).lower(*inputs).as_text()) is on_cpu
@@ -426,7 +426,7 @@ def test_other_convs_stay_xlas(monkeypatch, change):
         x, weight = x.astype(jnp.bfloat16), weight.astype(jnp.bfloat16)
     else:
         monkeypatch.setattr(layers, "WINOGRAD_MAX_INPUT_BYTES", x.nbytes - 1)
-    with layers.winograd_convolutions():
+    with layers.cpu_conv_forms():
         assert layers.winograd_applies(*gate, (1, 1), ((1, 1), (1, 1)), (1, 1)) is (
             jax.default_backend() == "cpu" and change != "large")
         assert not layers.winograd_applies(x, weight, strides, padding, (1, 1))

@@ -38,7 +38,7 @@ _TAPS_MIN_MACS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=N
 WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one
 WINOGRAD_MAX_INPUT_BYTES = 64 * 2**20  # its transformed input takes four times its input
 TAP_PRODUCT_MIN_CHANNELS = 32  # input channels from which a CPU bfloat16 conv goes by tap products
-_WINOGRAD = contextvars.ContextVar("winograd_convolutions", default=None)
+_CPU_CONV_FORMS = contextvars.ContextVar("cpu_conv_forms", default=None)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 LOOP_INVARIANTS = "loop_invariants"  # the collection of the convs of loop-invariant inputs (Conv2d)
 # XLA:CPU compiles convolutions to Eigen's kernels instead of its default YNNPACK fusions.
@@ -594,25 +594,25 @@ _conv2d_tap_gradient.defvjp(_conv2d_tap_gradient_fwd, _conv2d_tap_gradient_bwd)
 
 
 @contextlib.contextmanager
-def winograd_convolutions(enabled: bool = True) -> Iterator[None]:
-    """Whether convolutions traced inside may be Winograd ones (:func:`winograd_applies`)
-    or, in bfloat16, sums of tap products (:func:`tap_products_apply`).
+def cpu_conv_forms(enabled: bool = True) -> Iterator[None]:
+    """Whether convolutions traced inside may take the CPU forms: Winograd's in float32
+    (:func:`winograd_applies`), sums of tap products in bfloat16 (:func:`tap_products_apply`).
     The refinement iterations enter it (``refinement.py``: their convolutions run once per
     iteration; an encoder's run once, at sizes where Winograd's transformed input would
     add to the peak memory of a full-resolution forward). Off, it holds inside: every 2D
     convolution is then XLA's, as for an ONNX file, whose runtime has its own. A
     trace-time setting: enter it around the tracing."""
-    token = _WINOGRAD.set(enabled and _WINOGRAD.get() is not False)
+    token = _CPU_CONV_FORMS.set(enabled and _CPU_CONV_FORMS.get() is not False)
     try:
         yield
     finally:
-        _WINOGRAD.reset(token)
+        _CPU_CONV_FORMS.reset(token)
 
 
 def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
     """Whether :func:`conv2d` computes a conv as Winograd's F(2x2, 3x3)
     (:func:`_winograd_3x3`) where nothing differentiates it: inside
-    :func:`winograd_convolutions` (the refinement iterations), on CPU, in float32, a
+    :func:`cpu_conv_forms` (the refinement iterations), on CPU, in float32, a
     stride-1 undilated 3x3 conv padded by 1 with at least ``WINOGRAD_MIN_CHANNELS``
     (in, out) and an input of concrete sizes within ``WINOGRAD_MAX_INPUT_BYTES`` (the
     recurrent cells' gate convs, not a full-resolution forward's finest levels).
@@ -631,10 +631,10 @@ def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
 
 def _cpu_iteration_same_conv(x, kernel, strides, padding, dilation, dtype) -> bool:
     """The conditions the iterations' CPU conv forms share: inside
-    :func:`winograd_convolutions`, on CPU, input and kernel in ``dtype``, concrete sizes, an
+    :func:`cpu_conv_forms`, on CPU, input and kernel in ``dtype``, concrete sizes, an
     input within ``WINOGRAD_MAX_INPUT_BYTES``, and a stride-1 undilated conv of an odd
     kernel padded to keep its size."""
-    if not _WINOGRAD.get() or jax.default_backend() != "cpu":
+    if not _CPU_CONV_FORMS.get() or jax.default_backend() != "cpu":
         return False
     if not has_concrete_sizes(x) or x.dtype != dtype or kernel.dtype != dtype:
         return False
@@ -698,7 +698,7 @@ def _winograd_conv2d(x, kernel, bias):
 def tap_products_apply(x, kernel, strides, padding, dilation) -> bool:
     """Whether :func:`conv2d` computes a conv as a sum of tap products
     (:func:`_conv2d_by_tap_products`) where nothing differentiates it: inside
-    :func:`winograd_convolutions` (the refinement iterations), on CPU, in bfloat16, a
+    :func:`cpu_conv_forms` (the refinement iterations), on CPU, in bfloat16, a
     stride-1 undilated conv of an odd kernel larger than 1x1, padded to keep its size,
     with at least ``TAP_PRODUCT_MIN_CHANNELS`` input channels and an input of concrete sizes
     within ``WINOGRAD_MAX_INPUT_BYTES``. XLA:CPU has no bfloat16 convolution: it converts

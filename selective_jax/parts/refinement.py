@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from selective_jax.parts.context import RecurrentContext
-from selective_jax.parts.layers import LOOP_INVARIANTS, Dtype, prefer_tap_kernel_gradients, winograd_convolutions
+from selective_jax.parts.layers import LOOP_INVARIANTS, Dtype, cpu_conv_forms, prefer_tap_kernel_gradients
 from selective_jax.parts.update import MultiLevelUpdateBlock, UpdateBlockSpec
 
 
@@ -34,7 +34,7 @@ def _iteration_convolutions(unroll: bool) -> Iterator[None]:
     """The iterations' trace-time convolution settings: per-tap kernel gradients in a
     rolled loop, Winograd (float32) or tap-product (bfloat16) convolutions on CPU where
     nothing differentiates them."""
-    with prefer_tap_kernel_gradients(not unroll), winograd_convolutions():
+    with prefer_tap_kernel_gradients(not unroll), cpu_conv_forms():
         yield
 
 
