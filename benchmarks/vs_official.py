@@ -34,8 +34,8 @@ loaded machine every time stretches, and only memory stays comparable. ``--round
 alternates the two sides N times per row (official, port, official, port, ...): a row
 then gives each side's median time and largest peak, and the median of the N rounds' time
 ratios, each round's two processes minutes apart. On a shared VM whose speed moves between
-hours (the 2-core VMs': 30-60 %, and up to 3x for memory-bound work), one round's ratio
-can be off by as much. The ``steal %`` column is the CPU time the hypervisor gave to other
+hours (the 2-core VMs': whole forwards 30-60 %, one matrix product up to 3.7x), one round's
+ratio can be off by as much. The ``steal %`` column is the CPU time the hypervisor gave to other
 guests during the row (Linux's /proc/stat), a sign of such a neighbour.
 """
 
@@ -273,11 +273,11 @@ def round_ratios(official: list[dict], port: list[dict]) -> list[float]:
 
 def time_ratio(official: list[dict], port: list[dict]) -> str:
     """The median of the rounds' time ratios; against a cut-off official side, a bound."""
-    first, last = combined(official), combined(port)
-    if "seconds" not in last or "error" in first:
+    official_row, port_row = combined(official), combined(port)
+    if "seconds" not in port_row or "error" in official_row:
         return ""
-    if "timeout" in first:
-        return f"<{last['seconds'] / first['timeout']:.2f}x"
+    if "timeout" in official_row:
+        return f"<{port_row['seconds'] / official_row['timeout']:.2f}x"
     return f"{statistics.median(round_ratios(official, port)):.2f}x"
 
 
