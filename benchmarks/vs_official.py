@@ -271,14 +271,14 @@ def round_ratios(official: list[dict], port: list[dict]) -> list[float]:
     return [p["seconds"] / o["seconds"] for o, p in zip(official, port) if "seconds" in o and "seconds" in p]
 
 
-def time_ratio(official: list[dict], port: list[dict]) -> str:
-    """The median of the rounds' time ratios; against a cut-off official side, a bound."""
-    official_row, port_row = combined(official), combined(port)
-    if "seconds" not in port_row or "error" in official_row:
+def time_ratio(official: dict, port: dict, ratios: list[float]) -> str:
+    """The median of the rounds' time ratios (:func:`round_ratios`) of a row whose sides
+    :func:`combined` gives; against a cut-off official side, a bound."""
+    if "seconds" not in port or "error" in official:
         return ""
-    if "timeout" in official_row:
-        return f"<{port_row['seconds'] / official_row['timeout']:.2f}x"
-    return f"{statistics.median(round_ratios(official, port)):.2f}x"
+    if "timeout" in official:
+        return f"<{port['seconds'] / official['timeout']:.2f}x"
+    return f"{statistics.median(ratios):.2f}x"
 
 
 def memory_ratio(official: dict, port: dict) -> str:
@@ -354,13 +354,13 @@ def main(argv: list[str] | None = None) -> int:
             official = combined(rounds["official"])
             for label, _ in variants:
                 port = combined(rounds[label])
+                each_round = round_ratios(rounds["official"], rounds[label])
                 cells = [measurement_cell(figures) for figures in (official, port)]
-                ratios = f"{time_ratio(rounds['official'], rounds[label]):>11} {memory_ratio(official, port):>12}"
+                ratios = f"{time_ratio(official, port, each_round):>11} {memory_ratio(official, port):>12}"
                 print(f"{label:<8} {name:<15} {f'{height}x{width}, {iters}':<14} {cells[0]} {cells[1]} "
                       f"{ratios} {port.get('compile_s', float('nan')):14.1f} {steal:>7}", flush=True)
                 if args.rounds > 1:
-                    each = " ".join(f"{ratio:.2f}" for ratio in round_ratios(rounds["official"], rounds[label]))
-                    print(f"    time ratio per round: {each}")
+                    print(f"    time ratio per round: {' '.join(f'{ratio:.2f}' for ratio in each_round)}")
                 for side, figures in (("official", official), ("port", port)):
                     if "error" in figures:
                         print(f"    {side}: {figures['error']}")

@@ -425,7 +425,7 @@ def test_other_convs_stay_xlas(monkeypatch, change):
     elif change == "bfloat16":
         x, weight = x.astype(jnp.bfloat16), weight.astype(jnp.bfloat16)
     else:
-        monkeypatch.setattr(layers, "WINOGRAD_MAX_INPUT_BYTES", x.nbytes - 1)
+        monkeypatch.setattr(layers, "CPU_CONV_FORM_MAX_INPUT_BYTES", x.nbytes - 1)
     with layers.cpu_conv_forms():
         assert layers.winograd_applies(*gate, (1, 1), ((1, 1), (1, 1)), (1, 1)) is (
             jax.default_backend() == "cpu" and change != "large")

@@ -36,7 +36,7 @@ STEP_TAPS_MIN_MACS = 2**24  # kernel-gradient multiply-adds from which a one-dev
 # the bound from which "auto" takes "taps" where traced (None: nowhere)
 _TAPS_MIN_MACS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=None)
 WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one
-WINOGRAD_MAX_INPUT_BYTES = 64 * 2**20  # its transformed input takes four times its input
+CPU_CONV_FORM_MAX_INPUT_BYTES = 64 * 2**20  # the largest input a CPU conv form takes (Winograd's transformed one is 4x)
 TAP_PRODUCT_MIN_CHANNELS = 32  # input channels from which a CPU bfloat16 conv goes by tap products
 _CPU_CONV_FORMS = contextvars.ContextVar("cpu_conv_forms", default=None)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
@@ -614,7 +614,7 @@ def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
     (:func:`_winograd_3x3`) where nothing differentiates it: inside
     :func:`cpu_conv_forms` (the refinement iterations), on CPU, in float32, a
     stride-1 undilated 3x3 conv padded by 1 with at least ``WINOGRAD_MIN_CHANNELS``
-    (in, out) and an input of concrete sizes within ``WINOGRAD_MAX_INPUT_BYTES`` (the
+    (in, out) and an input of concrete sizes within ``CPU_CONV_FORM_MAX_INPUT_BYTES`` (the
     recurrent cells' gate convs, not a full-resolution forward's finest levels).
     XLA:CPU's convolutions and its batched matrix products run at about the same
     80-100 GFLOP/s on the 2-core VMs, and Winograd's form takes 16 products for each 2x2
@@ -632,7 +632,7 @@ def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
 def _cpu_iteration_same_conv(x, kernel, strides, padding, dilation, dtype) -> bool:
     """The conditions the iterations' CPU conv forms share: inside
     :func:`cpu_conv_forms`, on CPU, input and kernel in ``dtype``, concrete sizes, an
-    input within ``WINOGRAD_MAX_INPUT_BYTES``, and a stride-1 undilated conv of an odd
+    input within ``CPU_CONV_FORM_MAX_INPUT_BYTES``, and a stride-1 undilated conv of an odd
     kernel padded to keep its size."""
     if not _CPU_CONV_FORMS.get() or jax.default_backend() != "cpu":
         return False
@@ -641,7 +641,7 @@ def _cpu_iteration_same_conv(x, kernel, strides, padding, dilation, dtype) -> bo
     kh, kw = kernel.shape[:2]
     return (
         kh % 2 == 1 and kw % 2 == 1 and tuple(strides) == (1, 1) and tuple(dilation) == (1, 1)
-        and tuple(padding) == ((kh // 2, kh // 2), (kw // 2, kw // 2)) and _nbytes(x) <= WINOGRAD_MAX_INPUT_BYTES
+        and tuple(padding) == ((kh // 2, kh // 2), (kw // 2, kw // 2)) and _nbytes(x) <= CPU_CONV_FORM_MAX_INPUT_BYTES
     )
 
 
@@ -701,7 +701,7 @@ def tap_products_apply(x, kernel, strides, padding, dilation) -> bool:
     :func:`cpu_conv_forms` (the refinement iterations), on CPU, in bfloat16, a
     stride-1 undilated conv of an odd kernel larger than 1x1, padded to keep its size,
     with at least ``TAP_PRODUCT_MIN_CHANNELS`` input channels and an input of concrete sizes
-    within ``WINOGRAD_MAX_INPUT_BYTES``. XLA:CPU has no bfloat16 convolution: it converts
+    within ``CPU_CONV_FORM_MAX_INPUT_BYTES``. XLA:CPU has no bfloat16 convolution: it converts
     the input and kernel to float32 and back; its YNNPACK matrix products of bfloat16 to
     float32 run two to four times as fast as its float32 ones (on a Zen 4 VM with
     AVX512-BF16, 200-330 against 50-100 GFLOP/s). GPUs and TPUs keep XLA's."""
