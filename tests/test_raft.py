@@ -356,58 +356,6 @@ def test_cpu_gate_conv_is_winograd_forward_and_xla_differentiated(batch, height,
 
 
 @pytest.mark.parametrize(
-    "batch, height, width, in_channels, out_channels, kernel_size",
-    [(1, 8, 12, 128, 64, 3), (2, 7, 9, 32, 24, 5)],
-)
-def test_cpu_bfloat16_iteration_conv_is_tap_products_forward_and_xla_differentiated(
-        batch, height, width, in_channels, out_channels, kernel_size):
-    """In the iterations, where nothing differentiates it, a CPU bfloat16 same conv is a
-    sum of tap products accumulated in float32 (``layers.tap_products_apply``): no XLA
-    convolution in it, and the float64 conv of its bfloat16 inputs rounded once to
-    bfloat16 (within a bfloat16 rounding, no further from it than XLA's). Differentiated, it is XLA's
-    conv, outputs and gradients the same as outside the iterations."""
-    from selective_jax.parts import layers
-
-    rng = np.random.default_rng(7)
-    inputs = tuple(jnp.asarray(a, jnp.bfloat16) for a in (
-        rng.standard_normal((batch, height, width, in_channels)),
-        rng.standard_normal((kernel_size, kernel_size, in_channels, out_channels)) / kernel_size / np.sqrt(in_channels),
-        rng.standard_normal(out_channels)))
-    x, weight, bias = (np.asarray(a, np.float64) for a in inputs)
-    half = kernel_size // 2
-    same = ((half, half), (half, half))
-    padded = np.pad(x, ((0, 0), (half, half), (half, half), (0, 0)))
-    expected = bias + sum(np.einsum("nhwc,co->nhwo", padded[:, i:i + height, j:j + width], weight[i, j])
-                          for i, j in np.ndindex(kernel_size, kernel_size))
-
-    def convolve(x, w, b):
-        return layers.conv2d(x, w, (1, 1), same, bias=b)
-
-    on_cpu = jax.default_backend() == "cpu"
-    assert not layers.tap_products_apply(inputs[0], inputs[1], (1, 1), same, (1, 1))  # outside the iterations
-    as_float32 = tuple(a.astype(jnp.float32) for a in inputs[:2])
-    with layers.cpu_conv_forms():
-        assert layers.tap_products_apply(inputs[0], inputs[1], (1, 1), same, (1, 1)) is on_cpu
-        assert not layers.tap_products_apply(*as_float32, (1, 1), same, (1, 1))
-        assert ("convolution" not in jax.jit(convolve).lower(*inputs).as_text()) is on_cpu
-        products = jax.jit(lambda *a: convolve(*a))(*inputs)
-        y, vjp = jax.vjp(convolve, *inputs)
-        grads = vjp(out_grad := jnp.asarray(rng.standard_normal(expected.shape), jnp.bfloat16))
-    direct_forward = jax.jit(lambda *a: convolve(*a))
-    assert "convolution" in direct_forward.lower(*inputs).as_text()
-    direct = direct_forward(*inputs)
-    direct_grads = jax.vjp(convolve, *inputs)[1](out_grad)
-    bfloat16_rounding = 2.0**-8 * np.abs(expected) + 1e-6 * np.abs(expected).max()
-    assert products.dtype == jnp.bfloat16
-    assert np.all(np.abs(np.asarray(products, np.float64) - expected) <= bfloat16_rounding)
-    error = {name: np.abs(np.asarray(out, np.float64) - expected).max() for name, out in (("products", products), ("xla", direct))}
-    assert error["products"] <= error["xla"]  # XLA's rounds the conv, then its sum with the bias
-    np.testing.assert_array_equal(np.asarray(y, np.float32), np.asarray(direct, np.float32))
-    for got, want in zip(grads, direct_grads):
-        np.testing.assert_array_equal(np.asarray(got, np.float32), np.asarray(want, np.float32))
-
-
-@pytest.mark.parametrize(
     "change",
     ["stride", "padding", "narrow", "bfloat16", "large"],
 )

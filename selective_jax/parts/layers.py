@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from selective_jax.parts import onednn
+
 Dtype = Any
 
 NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
@@ -37,7 +39,6 @@ STEP_TAPS_MIN_MACS = 2**24  # kernel-gradient multiply-adds from which a one-dev
 _TAPS_MIN_MACS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=None)
 WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one
 CPU_CONV_FORM_MAX_INPUT_BYTES = 64 * 2**20  # the largest input a CPU conv form takes (Winograd's transformed one is 4x)
-TAP_PRODUCT_MIN_CHANNELS = 32  # input channels from which a CPU bfloat16 conv goes by tap products
 _CPU_CONV_FORMS = contextvars.ContextVar("cpu_conv_forms", default=None)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 LOOP_INVARIANTS = "loop_invariants"  # the collection of the convs of loop-invariant inputs (Conv2d)
@@ -56,8 +57,9 @@ def eigen_convolutions() -> dict[str, str] | None:
 def forward_compiler_options(height: int, width: int, dtype: Dtype = jnp.float32) -> dict[str, str] | None:
     """A forward program's options for (padded) images of ``height`` x ``width`` computed
     in ``dtype``: a bfloat16 forward keeps XLA's defaults, whose YNNPACK matrix products
-    take bfloat16 (:func:`tap_products_apply`; Eigen's convert them to float32: a bfloat16
-    12288x3456 by 3456x128 product 48 against 202 ms on a Zen 4 VM). A float32 forward takes
+    (the correlations) take bfloat16 (Eigen's convert them to float32: a bfloat16
+    12288x3456 by 3456x128 product 48 against 202 ms on a Zen 4 VM); its convolutions are
+    oneDNN's (:func:`onednn_applies`). A float32 forward takes
     :func:`eigen_convolutions` from ``EIGEN_FORWARD_MIN_PIXELS``, where they ran faster on
     the 2-core VMs (Selective-RAFT's forward at 384x512, 32 iterations, 18.0 -> 15.5 s;
     Selective-IGEV's 14.9 -> 13.3 s; Selective-IGEV at full resolution 260 -> 150 s, peak
@@ -275,19 +277,19 @@ def conv2d(
     summed over batch and space: the same products summed in another order, accumulated
     in at least float32. ``bias`` (out,), if given, is added to the output. A large
     same-shape conv runs in place (:func:`_conv2d_in_place`); where nothing
-    differentiates it, a CPU conv in the refinement iterations is a Winograd one in
-    float32 (:func:`winograd_applies`) and a sum of tap products in bfloat16
-    (:func:`tap_products_apply`)."""
+    differentiates it, a CPU conv is oneDNN's in bfloat16 (:func:`onednn_applies`) and in
+    the refinement iterations a Winograd one in float32 (:func:`winograd_applies`)."""
     strides, dilation = tuple(strides), tuple(dilation)
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
     whole = _whole_conv2d(x, kernel, strides, padding, dilation, kernel_gradient)
     rows = _in_place_conv_rows(x, kernel, strides, padding, dilation)
     if rows is not None:
         return where_not_differentiated(whole, functools.partial(_conv2d_in_place, padding=padding, rows=rows))(x, kernel, bias)
+    if onednn_applies(x, kernel):
+        onednn_conv = functools.partial(_onednn_conv2d, strides=strides, padding=padding, dilation=dilation)
+        return where_not_differentiated(whole, onednn_conv)(x, kernel, bias)
     if winograd_applies(x, kernel, strides, padding, dilation):
         return where_not_differentiated(whole, _winograd_conv2d)(x, kernel, bias)
-    if tap_products_apply(x, kernel, strides, padding, dilation):
-        return where_not_differentiated(whole, _conv2d_by_tap_products)(x, kernel, bias)
     return whole(x, kernel, bias)
 
 
@@ -307,7 +309,9 @@ def conv2d_of_concatenated(
     a training step kept every iteration's concatenations for its backward pass beside the
     parts they copy (Selective-RAFT's 4-iteration step at 320x736: plan 4.96 -> 4.22 GiB, as
     fast). Elsewhere (a forward on small maps) one conv of the concatenation, as fast and
-    open to Winograd's form (:func:`winograd_applies`)."""
+    open to Winograd's form (:func:`winograd_applies`), or where oneDNN's convs apply
+    (:func:`onednn_applies`) a chain of them, each adding the partial sum before it
+    (:func:`_onednn_conv2d_by_parts`)."""
     strides, dilation = tuple(strides), tuple(dilation)
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
     by_parts = functools.partial(_conv2d_by_parts, strides=strides, padding=padding, dilation=dilation)
@@ -318,6 +322,9 @@ def conv2d_of_concatenated(
     def concatenated(inputs, kernel, bias):
         return conv2d(jnp.concatenate(inputs, axis=-1), kernel, strides, padding, dilation, bias=bias)
 
+    if onednn_applies(inputs[0], kernel):
+        chained = functools.partial(_onednn_conv2d_by_parts, strides=strides, padding=padding, dilation=dilation)
+        return where_not_differentiated(by_parts, chained)(tuple(inputs), kernel, bias)
     return where_not_differentiated(by_parts, concatenated)(tuple(inputs), kernel, bias)
 
 
@@ -482,8 +489,7 @@ def _conv2d_in_place(x, kernel, bias, padding, rows):
         below = jax.lax.dynamic_slice_in_dim(out, jnp.minimum(top + rows, height - halo), halo, axis=1)
         below = jnp.where(index < blocks - 1, below, jnp.zeros_like(below))
         window = jnp.concatenate([above, inputs, below], axis=1)
-        rows_out = _lax_conv2d(window, kernel, (1, 1), ((0, 0), padding[1]), (1, 1))
-        rows_out = rows_out if bias is None else rows_out + bias
+        rows_out = _forward_conv2d(window, kernel, (1, 1), ((0, 0), padding[1]), (1, 1), bias)
         # The window is carried, and the next block's rows above cut from it: cut from
         # the input, they would be read after the update, which XLA keeps apart by
         # copying the whole carry.
@@ -596,17 +602,61 @@ _conv2d_tap_gradient.defvjp(_conv2d_tap_gradient_fwd, _conv2d_tap_gradient_bwd)
 @contextlib.contextmanager
 def cpu_conv_forms(enabled: bool = True) -> Iterator[None]:
     """Whether convolutions traced inside may take the CPU forms: Winograd's in float32
-    (:func:`winograd_applies`), sums of tap products in bfloat16 (:func:`tap_products_apply`).
-    The refinement iterations enter it (``refinement.py``: their convolutions run once per
-    iteration; an encoder's run once, at sizes where Winograd's transformed input would
-    add to the peak memory of a full-resolution forward). Off, it holds inside: every 2D
-    convolution is then XLA's, as for an ONNX file, whose runtime has its own. A
-    trace-time setting: enter it around the tracing."""
+    (:func:`winograd_applies`), where on, and oneDNN's in bfloat16 (:func:`onednn_applies`)
+    unless off. The refinement iterations turn it on (``refinement.py``: their
+    convolutions run once per iteration; an encoder's run once, at sizes where Winograd's
+    transformed input would add to the peak memory of a full-resolution forward). Off, it
+    holds inside: every 2D convolution is then XLA's, as for an exported program, whose
+    runtime has its own. A trace-time setting: enter it around the tracing."""
     token = _CPU_CONV_FORMS.set(enabled and _CPU_CONV_FORMS.get() is not False)
     try:
         yield
     finally:
         _CPU_CONV_FORMS.reset(token)
+
+
+def onednn_applies(x: jax.Array, kernel: jax.Array) -> bool:
+    """Whether :func:`conv2d` computes a conv as oneDNN's (:func:`onednn.onednn_conv2d`)
+    where nothing differentiates it: on CPU where this jaxlib runs it
+    (:func:`onednn.available`), input and kernel in bfloat16 on a CPU with bfloat16
+    instructions (:func:`onednn.has_bfloat16_kernels`), concrete sizes, not inside
+    ``cpu_conv_forms(False)``. XLA:CPU has no bfloat16 convolution: it converts the input
+    and kernel to float32 and back; oneDNN's bfloat16 kernels ran 2-3x faster on a Zen 4
+    VM (3x3, 384 -> 128 at 96x128: 57 against 138 ms; 64 -> 64 at 384x512: 108 against
+    305). GPUs and TPUs keep XLA's."""
+    return (
+        _CPU_CONV_FORMS.get() is not False and jax.default_backend() == "cpu" and has_concrete_sizes(x)
+        and x.dtype == jnp.bfloat16 and kernel.dtype == jnp.bfloat16
+        and onednn.has_bfloat16_kernels() and onednn.available()
+    )
+
+
+def _onednn_conv2d(x, kernel, bias, strides, padding, dilation):
+    return onednn.onednn_conv2d(x, kernel, strides, padding, dilation, bias)
+
+
+def _onednn_conv2d_by_parts(inputs, kernel, bias, strides, padding, dilation):
+    """The conv of ``inputs`` concatenated along their channels, as oneDNN's conv of each
+    input with its kernel rows, each adding the float32 partial sum of the ones before
+    (the last one the bias too) and rounding once, at the end: no concatenation is
+    written and read (Selective-IGEV's gate inputs: 6 per iteration, 5-7 ms each, in
+    bfloat16 at 384x512)."""
+    total = None
+    parts = list(zip(inputs, _kernel_rows(kernel, [x.shape[-1] for x in inputs])))
+    for index, (x, part) in enumerate(parts):
+        last = index == len(parts) - 1
+        total = onednn.onednn_conv2d(x, part, strides, padding, dilation, bias if last else None, total,
+                                     None if last else jnp.float32)
+    return total
+
+
+def _forward_conv2d(x, kernel, strides, padding, dilation, bias=None):
+    """A conv nothing differentiates (the in-place forms' blocks): oneDNN's where it
+    applies (:func:`onednn_applies`), else XLA's; plus ``bias``."""
+    if onednn_applies(x, kernel):
+        return _onednn_conv2d(x, kernel, bias, strides, padding, dilation)
+    y = _lax_conv2d(x, kernel, strides, padding, dilation)
+    return y if bias is None else y + bias
 
 
 def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
@@ -693,47 +743,6 @@ def _winograd_3x3(x, kernel):
 def _winograd_conv2d(x, kernel, bias):
     y = _winograd_3x3(x, kernel)
     return y if bias is None else y + bias
-
-
-def tap_products_apply(x, kernel, strides, padding, dilation) -> bool:
-    """Whether :func:`conv2d` computes a conv as a sum of tap products
-    (:func:`_conv2d_by_tap_products`) where nothing differentiates it: inside
-    :func:`cpu_conv_forms` (the refinement iterations), on CPU, in bfloat16, a
-    stride-1 undilated conv of an odd kernel larger than 1x1, padded to keep its size,
-    with at least ``TAP_PRODUCT_MIN_CHANNELS`` input channels and an input of concrete sizes
-    within ``CPU_CONV_FORM_MAX_INPUT_BYTES``. XLA:CPU has no bfloat16 convolution: it converts
-    the input and kernel to float32 and back; its YNNPACK matrix products of bfloat16 to
-    float32 run two to four times as fast as its float32 ones (on a Zen 4 VM with
-    AVX512-BF16, 200-330 against 50-100 GFLOP/s). GPUs and TPUs keep XLA's."""
-    return (
-        _cpu_iteration_same_conv(x, kernel, strides, padding, dilation, jnp.bfloat16)
-        and kernel.shape[0] * kernel.shape[1] > 1 and kernel.shape[2] >= TAP_PRODUCT_MIN_CHANNELS
-    )
-
-
-def _conv2d_by_tap_products(x, kernel, bias):
-    """A stride-1 conv that keeps the size, as the sum over the kernel's taps (i, j) of a
-    matrix product of the padded input's pixels with that tap, accumulated in float32.
-    Flattened, the padded map's rows are one sequence of pixels: the tap (i, j) of an
-    output pixel p (counted along the padded width w) is pixel p + i * w + j there, so
-    each tap's inputs are one contiguous slice, and the columns past the image width are
-    cropped after. One more padded row keeps the last tap's slice inside the map. The
-    same products per output pixel as the direct conv, summed in another order, rounded
-    to bfloat16 once."""
-    batch, height, width, channels = x.shape
-    kh, kw = kernel.shape[:2]
-    row = width + kw - 1
-    flat = _pad_spatial(x, ((kh // 2, kh // 2 + 1), (kw // 2, kw // 2))).reshape(batch, -1, channels)
-    pixels = height * row
-    total = None
-    for i, j in np.ndindex(kh, kw):
-        start = i * row + j
-        y = jax.lax.dot_general(flat[:, start:start + pixels], kernel[i, j], (((2,), (0,)), ((), ())),
-                                preferred_element_type=jnp.float32)
-        total = y if total is None else total + y
-    if bias is not None:
-        total = total + bias
-    return total.reshape(batch, height, row, -1)[:, :, :width].astype(x.dtype)
 
 
 def resolve_conv3d_lowering(lowering: str) -> str:
@@ -835,7 +844,7 @@ def _conv3d_in_place(x, kernel, padding, per_block):
         following = jnp.where(last_block, 0.0, following).astype(x.dtype)
         window = jnp.concatenate([preceding, planes, following], axis=1)[0]
         tap_planes = [window[tap:tap + per_block] for tap in range(kernel.shape[0])]
-        total = _sum_over_depth_taps(tap_planes, kernel, lambda planes, k: _lax_conv2d(planes, k, (1, 1), pads, (1, 1)))
+        total = _sum_over_depth_taps(tap_planes, kernel, lambda planes, k: _forward_conv2d(planes, k, (1, 1), pads, (1, 1)))
         # The centre tap's input, the block's own planes, is carried (the next block's
         # planes before are its last ones): an input of a product, it is read from the
         # volume before the update. Anything read from the volume that does not feed the

@@ -32,8 +32,7 @@ from selective_jax.parts.update import MultiLevelUpdateBlock, UpdateBlockSpec
 @contextlib.contextmanager
 def _iteration_convolutions(unroll: bool) -> Iterator[None]:
     """The iterations' trace-time convolution settings: per-tap kernel gradients in a
-    rolled loop, Winograd (float32) or tap-product (bfloat16) convolutions on CPU where
-    nothing differentiates them."""
+    rolled loop, Winograd convolutions (float32) on CPU where nothing differentiates them."""
     with prefer_tap_kernel_gradients(not unroll), cpu_conv_forms():
         yield
 
