@@ -621,9 +621,9 @@ def onednn_applies(x: jax.Array, kernel: jax.Array) -> bool:
     (:func:`onednn.available`), input and kernel in bfloat16 on a CPU with bfloat16
     instructions (:func:`onednn.has_bfloat16_kernels`), concrete sizes, not inside
     ``cpu_conv_forms(False)``. XLA:CPU has no bfloat16 convolution: it converts the input
-    and kernel to float32 and back; oneDNN's bfloat16 kernels ran 2-3x faster on a Zen 4
-    VM (3x3, 384 -> 128 at 96x128: 57 against 138 ms; 64 -> 64 at 384x512: 108 against
-    305). GPUs and TPUs keep XLA's."""
+    and kernel to float32 and back; oneDNN's bfloat16 kernels ran 2.4-3.8x faster on a
+    Zen 4 VM (3x3, 384 -> 128 at 96x128: 27.6 against 73.1 ms; 64 -> 64 at 384x512: 36.9
+    against 139.9), as fast as torch's. GPUs and TPUs keep XLA's."""
     return (
         _CPU_CONV_FORMS.get() is not False and jax.default_backend() == "cpu" and has_concrete_sizes(x)
         and x.dtype == jnp.bfloat16 and kernel.dtype == jnp.bfloat16
