@@ -322,7 +322,7 @@ def conv2d_of_concatenated(
     def concatenated(inputs, kernel, bias):
         return conv2d(jnp.concatenate(inputs, axis=-1), kernel, strides, padding, dilation, bias=bias)
 
-    if onednn_applies(inputs[0], kernel):
+    if all(onednn_applies(x, kernel) for x in inputs):
         chained = functools.partial(_onednn_conv2d_by_parts, strides=strides, padding=padding, dilation=dilation)
         return where_not_differentiated(by_parts, chained)(tuple(inputs), kernel, bias)
     return where_not_differentiated(by_parts, concatenated)(tuple(inputs), kernel, bias)

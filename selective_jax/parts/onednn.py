@@ -171,20 +171,23 @@ def onednn_conv2d(
 
 
 def _probe() -> bool:
-    """Two small convs (strided with uneven padding and a bias; dilated) against XLA's,
-    each within ``PROBE_TOLERANCE`` of the output's scale; False on an error raised.
-    Evaluated eagerly, also when asked while a function is traced. A jaxlib that reads
-    the config otherwise may abort the process instead (oneDNN's checks)."""
+    """Two small convs against XLA's, each within ``PROBE_TOLERANCE`` of the output's
+    scale: strided with uneven padding, a bias and an addend (every post-op the layers
+    use); dilated. False on an error raised. Evaluated eagerly, also when asked while a
+    function is traced. A jaxlib that reads the config otherwise may abort the process
+    instead (oneDNN's checks)."""
     rng = np.random.default_rng(0)
-    x, kernel, bias = (np.asarray(rng.standard_normal(shape), np.float32) for shape in ((2, 9, 11, 8), (3, 3, 8, 5), (5,)))
-    cases = [((2, 1), ((1, 0), (2, 1)), (1, 1), bias), ((1, 1), ((2, 2), (2, 2)), (2, 2), None)]
+    x, kernel, bias, addend = (np.asarray(rng.standard_normal(shape), np.float32)
+                               for shape in ((2, 9, 11, 8), (3, 3, 8, 5), (5,), (2, 4, 12, 5)))
+    cases = [((2, 1), ((1, 0), (2, 1)), (1, 1), bias, addend), ((1, 1), ((2, 2), (2, 2)), (2, 2), None, None)]
     try:
         with jax.ensure_compile_time_eval():
-            for strides, padding, dilation, b in cases:
+            for strides, padding, dilation, b, a in cases:
                 ours = onednn_conv2d(jnp.asarray(x), jnp.asarray(kernel), strides, padding, dilation,
-                                     None if b is None else jnp.asarray(b))
+                                     *(None if v is None else jnp.asarray(v) for v in (b, a)))
                 theirs = jax.lax.conv_general_dilated(x, kernel, strides, padding, rhs_dilation=dilation,
-                                                      dimension_numbers=_NHWC_HWIO) + (0 if b is None else b)
+                                                      dimension_numbers=_NHWC_HWIO)
+                theirs = theirs + sum(v for v in (b, a) if v is not None)
                 error = float(jnp.max(jnp.abs(ours - theirs)) / jnp.max(jnp.abs(theirs)))
                 if not error <= PROBE_TOLERANCE:
                     return False
