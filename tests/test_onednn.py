@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import platform
 
 import jax
 import jax.numpy as jnp
@@ -11,9 +10,6 @@ import numpy as np
 import pytest
 
 from selective_jax.parts import layers, onednn
-
-ON_X86_CPU = jax.default_backend() == "cpu" and platform.machine().lower() in ("x86_64", "amd64")
-BFLOAT16_KERNELS = ON_X86_CPU and onednn.has_bfloat16_kernels()
 
 
 def _float64_conv(x, weight, strides, padding, dilation):
@@ -31,9 +27,17 @@ def _float64_conv(x, weight, strides, padding, dilation):
     return total
 
 
+@pytest.fixture
+def bfloat16_kernels(monkeypatch):
+    """The layers take oneDNN's bfloat16 convs whatever the CPU's instructions (without
+    AVX512-BF16 or AMX oneDNN's slow kernels compute the same sums; these maps are tiny)."""
+    monkeypatch.setattr(onednn, "has_bfloat16_kernels", lambda: True)
+
+
 def test_this_jaxlib_runs_onednn_convolutions():
-    """jaxlib's x86 CPU builds link oneDNN: losing it would put every bfloat16 CPU conv back on XLA's."""
-    assert onednn.available() is ON_X86_CPU
+    """jaxlib's x86 CPU builds (the suite's machines) link oneDNN: losing it would put every
+    bfloat16 CPU conv back on XLA's."""
+    assert onednn.available()
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
@@ -51,8 +55,6 @@ def test_onednn_conv_is_the_direct_conv_rounded_once(dtype, shape, kernel_size, 
     """Against the float64 conv of the same (rounded) inputs plus the bias: float32 within
     its rounding, bfloat16 within one bfloat16 rounding (accumulated in float32, bias
     included, rounded once)."""
-    if not ON_X86_CPU:
-        pytest.skip("oneDNN's convolutions run on x86 CPUs")
     rng = np.random.default_rng(3)
     in_channels, out_channels = shape[-1], 8
     x, weight, bias = (jnp.asarray(a, dtype) for a in (
@@ -76,14 +78,12 @@ def test_bfloat16_kernels_need_bfloat16_instructions(tmp_path, flags, fast):
     assert not onednn.has_bfloat16_kernels(tmp_path / "missing")
 
 
-def test_a_bfloat16_conv2d_is_onednns_forward_and_xlas_differentiated():
+def test_a_bfloat16_conv2d_is_onednns_forward_and_xlas_differentiated(bfloat16_kernels):
     """On CPU, where nothing differentiates it, a bfloat16 :func:`layers.conv2d` (inside
     the iterations or not) is oneDNN's custom call, no XLA convolution, and no further
     from the float64 conv than XLA's (which rounds the conv, then its sum with the bias).
     Differentiated, and inside ``cpu_conv_forms(False)``, it is XLA's: the same outputs
     and gradients as XLA's conv."""
-    if not BFLOAT16_KERNELS:
-        pytest.skip("oneDNN's bfloat16 convolutions take a CPU with AVX512-BF16 or AMX")
     rng = np.random.default_rng(7)
     inputs = tuple(jnp.asarray(a, jnp.bfloat16) for a in (
         rng.standard_normal((2, 7, 9, 64)), rng.standard_normal((3, 3, 64, 24)) / 24, rng.standard_normal(24)))
@@ -122,8 +122,6 @@ def test_the_addend_joins_the_sum_before_it_is_rounded(addend_dtype, out_dtype):
     """A bfloat16 conv plus its bias and an addend, rounded once to ``out_dtype``: float32
     within its rounding of the float64 sum, bfloat16 within one bfloat16 rounding; and
     under vmap, the input and addend batched together, the same per item."""
-    if not ON_X86_CPU:
-        pytest.skip("oneDNN's convolutions run on x86 CPUs")
     rng = np.random.default_rng(11)
     x, weight, bias = (jnp.asarray(a, jnp.bfloat16) for a in (
         rng.standard_normal((3, 6, 7, 16)), rng.standard_normal((3, 3, 16, 8)) / 12, rng.standard_normal(8)))
@@ -143,14 +141,12 @@ def test_the_addend_joins_the_sum_before_it_is_rounded(addend_dtype, out_dtype):
     np.testing.assert_array_equal(np.asarray(per_item, np.float32), np.asarray(y, np.float32))
 
 
-def test_a_bfloat16_conv_of_concatenated_maps_chains_onednn_convs_and_builds_no_concatenation():
+def test_a_bfloat16_conv_of_concatenated_maps_chains_onednn_convs_and_builds_no_concatenation(bfloat16_kernels):
     """``layers.conv2d_of_concatenated`` in bfloat16 where nothing differentiates it: one
     oneDNN conv per part, each adding the float32 sum before it, no concatenation, within
     one bfloat16 rounding of the float64 conv of the concatenation (bias included).
     Differentiated: XLA's convs of the parts, the gradients those of the concatenation's
     conv."""
-    if not BFLOAT16_KERNELS:
-        pytest.skip("oneDNN's bfloat16 convolutions take a CPU with AVX512-BF16 or AMX")
     rng = np.random.default_rng(13)
     parts = tuple(jnp.asarray(rng.standard_normal((1, 6, 9, c)), jnp.bfloat16) for c in (16, 24, 8))
     weight = jnp.asarray(rng.standard_normal((3, 3, 48, 12)) / 20, jnp.bfloat16)
@@ -186,7 +182,7 @@ def fresh_probe():
 def test_the_probe_of_an_unverified_jaxlib_runs_in_a_child(monkeypatch, fresh_probe):
     """A jaxlib this project has not checked is probed in a child process, with the same answer."""
     monkeypatch.setattr(onednn, "VERIFIED_JAXLIBS", ())
-    assert onednn.available() is ON_X86_CPU
+    assert onednn.available()
 
 
 @pytest.mark.parametrize("misread", ["one-based dimensions", "transposed kernel", "unknown target"])
@@ -194,8 +190,6 @@ def test_a_jaxlib_that_reads_the_call_otherwise_keeps_xlas_convolutions(monkeypa
     """A child probing a config its jaxlib would read otherwise (the one-based dimensions
     of older XLA; a kernel's in and out swapped) aborts, or fails on a target it lacks:
     :func:`onednn.available` is False, and no conv is oneDNN's."""
-    if not ON_X86_CPU:
-        pytest.skip("oneDNN's convolutions run on x86 CPUs")
     edit = {
         "one-based dimensions": "onednn._config = lambda *a, real=onednn._config: real(*a).replace("
                                 "'[1, 2]', '[2, 3]').replace('[0, 1]', '[1, 2]')",

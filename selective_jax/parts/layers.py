@@ -38,7 +38,7 @@ STEP_TAPS_MIN_MACS = 2**24  # kernel-gradient multiply-adds from which a one-dev
 # the bound from which "auto" takes "taps" where traced (None: nowhere)
 _TAPS_MIN_MACS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=None)
 WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one
-CPU_CONV_FORM_MAX_INPUT_BYTES = 64 * 2**20  # the largest input a CPU conv form takes (Winograd's transformed one is 4x)
+CPU_CONV_FORM_MAX_INPUT_BYTES = 64 * 2**20  # the largest input a Winograd conv takes (its transformed one is 4x)
 _CPU_CONV_FORMS = contextvars.ContextVar("cpu_conv_forms", default=None)
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 LOOP_INVARIANTS = "loop_invariants"  # the collection of the convs of loop-invariant inputs (Conv2d)
@@ -319,13 +319,13 @@ def conv2d_of_concatenated(
     if is_large_map(jax.ShapeDtypeStruct(shape, inputs[0].dtype)):
         return by_parts(tuple(inputs), kernel, bias)
 
-    def concatenated(inputs, kernel, bias):
-        return conv2d(jnp.concatenate(inputs, axis=-1), kernel, strides, padding, dilation, bias=bias)
-
     if all(onednn_applies(x, kernel) for x in inputs):
-        chained = functools.partial(_onednn_conv2d_by_parts, strides=strides, padding=padding, dilation=dilation)
-        return where_not_differentiated(by_parts, chained)(tuple(inputs), kernel, bias)
-    return where_not_differentiated(by_parts, concatenated)(tuple(inputs), kernel, bias)
+        forward = functools.partial(_onednn_conv2d_by_parts, strides=strides, padding=padding, dilation=dilation)
+    else:
+        def forward(inputs, kernel, bias):
+            return conv2d(jnp.concatenate(inputs, axis=-1), kernel, strides, padding, dilation, bias=bias)
+
+    return where_not_differentiated(by_parts, forward)(tuple(inputs), kernel, bias)
 
 
 def _conv2d_by_parts(inputs, kernel, bias, strides, padding, dilation):
@@ -672,26 +672,13 @@ def winograd_applies(x, kernel, strides, padding, dilation) -> bool:
     stays XLA's: there Winograd's forward and input gradient gained little and took more
     memory. cuDNN chooses its
     own algorithms, Winograd's among them: GPUs and TPUs keep XLA's."""
+    if not _CPU_CONV_FORMS.get() or jax.default_backend() != "cpu" or not has_concrete_sizes(x):
+        return False
     return (
-        _cpu_iteration_same_conv(x, kernel, strides, padding, dilation, jnp.float32)
-        and kernel.shape[:2] == (3, 3)
+        x.dtype == jnp.float32 and kernel.dtype == jnp.float32 and kernel.shape[:2] == (3, 3)
+        and tuple(strides) == (1, 1) and tuple(dilation) == (1, 1) and tuple(padding) == ((1, 1), (1, 1))
         and kernel.shape[2] >= WINOGRAD_MIN_CHANNELS[0] and kernel.shape[3] >= WINOGRAD_MIN_CHANNELS[1]
-    )
-
-
-def _cpu_iteration_same_conv(x, kernel, strides, padding, dilation, dtype) -> bool:
-    """The conditions the iterations' CPU conv forms share: inside
-    :func:`cpu_conv_forms`, on CPU, input and kernel in ``dtype``, concrete sizes, an
-    input within ``CPU_CONV_FORM_MAX_INPUT_BYTES``, and a stride-1 undilated conv of an odd
-    kernel padded to keep its size."""
-    if not _CPU_CONV_FORMS.get() or jax.default_backend() != "cpu":
-        return False
-    if not has_concrete_sizes(x) or x.dtype != dtype or kernel.dtype != dtype:
-        return False
-    kh, kw = kernel.shape[:2]
-    return (
-        kh % 2 == 1 and kw % 2 == 1 and tuple(strides) == (1, 1) and tuple(dilation) == (1, 1)
-        and tuple(padding) == ((kh // 2, kh // 2), (kw // 2, kw // 2)) and _nbytes(x) <= CPU_CONV_FORM_MAX_INPUT_BYTES
+        and _nbytes(x) <= CPU_CONV_FORM_MAX_INPUT_BYTES
     )
 
 
