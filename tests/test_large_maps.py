@@ -269,6 +269,32 @@ def test_encoders_by_rows_keep_two_full_resolution_maps():
     assert max(plans.values()) <= 2.25, plans
 
 
+def test_full_resolution_selective_igev_plans_under_its_memory_bound():
+    """XLA's memory plan of Selective-IGEV's test-mode forward at Middlebury's full
+    resolution (1984x2880, max_disp 768, 4 iterations; the memory scheduler, as the
+    command-line tools ask): at most 4.8 GiB of temporaries (4.66 measured), which with the process's own
+    ~0.7 GiB keeps its peak under half the official code's 11.5 GiB. The geometry
+    volume and the correlation (2.04 and 0.96 GiB) are most of it; the 1/2 stem held
+    through the iterations and the coarser states resized columns last (each consumer a
+    transposed copy) had it at 5.06 GiB. Compiled only, in a fresh process."""
+    script = textwrap.dedent("""
+        import json
+        from selective_jax.inference import prefer_memory_scheduler
+        prefer_memory_scheduler()
+        import jax, jax.numpy as jnp
+        from selective_jax.models import get_model_spec
+        spec = get_model_spec("selective_igev")
+        config = spec.config(max_disp=768)
+        model = spec.build(config)
+        image = jax.ShapeDtypeStruct((1, 1984, 2880, 3), jnp.float32)
+        forward = jax.jit(lambda v, a, b: model.apply(v, a, b, iters=4, test_mode=True))
+        memory = forward.lower(spec.variable_shapes(config), image, image).compile().memory_analysis()
+        print(json.dumps(memory.temp_size_in_bytes / 2**30))
+    """)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert json.loads(result.stdout.strip().splitlines()[-1]) <= 4.8
+
+
 @pytest.mark.parametrize("shape", [(2, 5, 7, 3), (1, 4, 5, 6, 3)])  # 2D, 3D
 def test_transposed_conv_in_place_is_its_stacked_phases(monkeypatch, shape):
     """A large transposed conv writes its output phases into one buffer by a loop: the

@@ -28,7 +28,7 @@ iteration ``lookup``, ``delta_disp`` and ``mask`` (the scaled mask features).
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable
 
 import flax.linen as nn
 import jax
@@ -40,7 +40,7 @@ from selective_jax.parts.context import hidden_and_context
 from selective_jax.parts.conv_blocks import BasicConv, Conv2x, FeatureAttention, conv_transpose
 from selective_jax.parts.encoders import ContextEncoder
 from selective_jax.parts.geometry import combined_geometry_volume
-from selective_jax.parts.layers import Dtype, conv, instance_norm
+from selective_jax.parts.layers import Dtype, after, conv, instance_norm
 from selective_jax.parts.mobilenet import FeatureNetwork
 from selective_jax.parts.refinement import prepare_stereo_pair, refinement_scan
 from selective_jax.parts.update import UpdateBlockSpec
@@ -56,13 +56,14 @@ def size_multiple(config: IGEVConfig) -> int:
     return SIZE_MULTIPLE
 
 
-def conv_in_block(views: Sequence[jax.Array], features: int, stride: int, name: str, dtype: Dtype) -> list[jax.Array]:
+def conv_in_block(features: int, stride: int, name: str, dtype: Dtype) -> Callable[[jax.Array], jax.Array]:
     """``BasicConv_IN`` then a bias-free 3x3 conv, instance norm and ReLU: the official
     ``stem_2``, ``stem_4`` and ``spx_4`` sequentials, whose children ``<name>_0`` and
-    ``<name>_1`` it builds in the calling module; applied to each of ``views``."""
+    ``<name>_1`` it builds in the calling module; the returned function applies them (to
+    any number of maps, with the same parameters)."""
     first = BasicConv(features, kernel_size=3, stride=stride, padding=1, norm="instance", dtype=dtype, name=f"{name}_0")
     second = conv(features, kernel_size=3, padding=1, use_bias=False, dtype=dtype, name=f"{name}_1")
-    return [nn.relu(instance_norm(second(first(x)))) for x in views]
+    return lambda x: nn.relu(instance_norm(second(first(x))))
 
 
 class IGEVStereo(nn.Module):
@@ -107,8 +108,10 @@ class IGEVStereo(nn.Module):
         # the left's 1/2 map is kept for the last upsampling, where a slice of both
         # views' map would keep the right's alive too (0.17 GiB at 1984x2880).
         features = FeatureNetwork(dtype, name="feature")(images)
-        stem_2 = conv_in_block((image1, image2), 32, 2, "stem_2", dtype)
-        stem_4 = conv_in_block(stem_2, 48, 2, "stem_4", dtype)
+        stem_2_block = conv_in_block(32, 2, "stem_2", dtype)
+        stem_2 = [stem_2_block(image1), stem_2_block(image2)]
+        stem_4_block = conv_in_block(48, 2, "stem_4", dtype)
+        stem_4 = [stem_4_block(x) for x in stem_2]
         features[0] = jnp.concatenate([features[0], jnp.concatenate(stem_4, axis=0)], axis=-1)
         features_left = [f[:batch] for f in features]
         stem_2x = stem_2[0]
@@ -137,7 +140,7 @@ class IGEVStereo(nn.Module):
 
         # Superpixel weights of the initial disparity (built at init in any mode).
         if not test_mode or self.is_initializing():
-            (spx,) = conv_in_block((features_left[0],), 24, 1, "spx_4", dtype)
+            spx = conv_in_block(24, 1, "spx_4", dtype)(features_left[0])
             spx = Conv2x(32, "instance", dtype, name="spx_2")(spx, stem_2x)
             spx = conv_transpose(9, dtype=dtype, name="spx_0")(spx)
             init_weights = jax.nn.softmax(spx.astype(real), axis=-1)
@@ -172,6 +175,10 @@ class IGEVStereo(nn.Module):
             return context_upsample(disp, weights, FEATURE_FACTOR)
 
         if test_mode:
+            # The left 1/2 stem again, from the image, after the iterations: kept through
+            # them it would sit on the forward's peak (0.17 GiB at 1984x2880; the stem is
+            # ~1 % of the forward's arithmetic). The same operations give the same map.
+            stem_2x = stem_2_block(after(image1, disp))
             return upsample(disp, spx_2_gru(mask_feat, stem_2x))
         disps, mask_feats = per_iteration
         if cfg.unroll_iterations:

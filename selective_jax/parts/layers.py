@@ -1027,9 +1027,14 @@ def _align_corners_axis(x: jax.Array, axis: int, size: int) -> jax.Array:
 
 
 def resize_bilinear_align_corners(x: jax.Array, height: int, width: int) -> jax.Array:
-    """``F.interpolate(x, (height, width), mode='bilinear', align_corners=True)``, NHWC."""
-    x = _align_corners_axis(x, 1, height)
-    return _align_corners_axis(x, 2, width)
+    """``F.interpolate(x, (height, width), mode='bilinear', align_corners=True)``, NHWC.
+
+    Columns first, as PyTorch's kernel lerps: the last pass then gathers rows, whose
+    result XLA writes in NHWC, where a last pass over columns comes out width-major and
+    each consumer reads its own transposed copy (at the 1/4 level of a 1984x2880 forward,
+    two 0.17 GiB maps on the peak)."""
+    x = _align_corners_axis(x, 2, width)
+    return _align_corners_axis(x, 1, height)
 
 
 def resize_nearest(x: jax.Array, size: Sequence[int]) -> jax.Array:
