@@ -21,6 +21,9 @@ Rows, each for Selective-RAFT and Selective-IGEV, random weights and random imag
 * ``train``: one training step at --train-size (320x736), 22 iterations: forward, sequence loss,
   backward, gradient clipping at 1.0, AdamW (the port: its jitted ``train_step``, in the
   default configuration), median of --repeats steps after one untimed step;
+* ``compile``: the port's compile time of the ``forward`` row's program (rolled iterations)
+  at --iters against 4 iterations, in its first two columns (no official figure: PyTorch
+  runs eagerly); the ratio is the goal's, at most 1.2x;
 * ``full``: full-resolution Middlebury, --full-size (1984x2880), 4 iterations, IGEV max_disp 768, one
   timed forward after the port's compilation; for Selective-RAFT also the port with
   RAFT-Stereo's "alt" correlation (``corr_implementation="alt"``: correlations at the
@@ -57,8 +60,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / "tests" / "fixtures"
 OFFICIAL_FOLDER = {"selective_raft": "Selective-RAFT", "selective_igev": "Selective-IGEV"}
-ROWS = ("forward", "bf16", "train", "full")
-TRAIN_ITERS, FULL_ITERS, FULL_MAX_DISP = 22, 4, 768
+ROWS = ("forward", "bf16", "train", "compile", "full")
+TRAIN_ITERS, FULL_ITERS, FULL_MAX_DISP, COMPILE_BASE_ITERS = 22, 4, 768, 4
 
 
 def peak_rss_gib() -> float:
@@ -214,6 +217,8 @@ def run_port(name: str, row: str, height: int, width: int, iters: int, repeats: 
         forward = Forward(spec, config, iters)
         forward.compile(variables, left.shape, left.dtype)
         compile_s = time.perf_counter() - start
+        if row == "compile":
+            return {"seconds": compile_s, "peak_gib": peak_rss_gib()}
         timed = [forward(variables, left, right).seconds for _ in range(1 if row == "full" else repeats + 1)]
         timed = timed if row == "full" else timed[1:]
     return {"seconds": statistics.median(timed), "peak_gib": peak_rss_gib(), "compile_s": compile_s}
@@ -344,10 +349,12 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.models:
             height, width, iters = row_shape(row, args)
             variants = [(row, None)] + ([("full-alt", "alt")] if row == "full" and name == "selective_raft" else [])
+            # The compile row's first column is the port at COMPILE_BASE_ITERS iterations.
+            first = ("port", argparse.Namespace(**{**vars(args), "iters": COMPILE_BASE_ITERS})) if row == "compile" else ("official", args)
             before = cpu_ticks()
             rounds = {"official": [], **{label: [] for label, _ in variants}}
             for _ in range(args.rounds):
-                rounds["official"].append(measure("official", name, row, args))
+                rounds["official"].append(measure(first[0], name, row, first[1]))
                 for label, corr in variants:
                     rounds[label].append(measure("port", name, row, args, corr))
             steal = steal_percent(before, cpu_ticks())
@@ -359,6 +366,8 @@ def main(argv: list[str] | None = None) -> int:
                 ratios = f"{time_ratio(official, port, each_round):>11} {memory_ratio(official, port):>12}"
                 print(f"{label:<8} {name:<15} {f'{height}x{width}, {iters}':<14} {cells[0]} {cells[1]} "
                       f"{ratios} {port.get('compile_s', float('nan')):14.1f} {steal:>7}", flush=True)
+                if row == "compile":
+                    print(f"    compile time in s: the first columns the port at {COMPILE_BASE_ITERS} iterations, not the official code")
                 if args.rounds > 1:
                     print(f"    time ratio per round: {' '.join(f'{ratio:.2f}' for ratio in each_round)}")
                 for side, figures in (("official", official), ("port", port)):
