@@ -105,8 +105,9 @@ class IGEVStereo(nn.Module):
 
         # Every 2D norm is per sample (instance norm, frozen batch norm), so both
         # views go through the feature network as one batch; the stems go view by view:
-        # the left's 1/2 map is kept for the last upsampling, where a slice of both
-        # views' map would keep the right's alive too (0.17 GiB at 1984x2880).
+        # the left's 1/2 map is kept for the upsampling of training's predictions, where
+        # a slice of both views' map would keep the right's alive too (0.17 GiB at
+        # 1984x2880); test mode computes it again after the iterations.
         features = FeatureNetwork(dtype, name="feature")(images)
         stem_2_block = conv_in_block(32, 2, "stem_2", dtype)
         stem_2 = [stem_2_block(image1), stem_2_block(image2)]
