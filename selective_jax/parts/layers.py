@@ -40,7 +40,6 @@ _TAPS_MIN_MACS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=N
 WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one
 CPU_CONV_FORM_MAX_INPUT_BYTES = 64 * 2**20  # the largest input a Winograd conv takes (its transformed one is 4x)
 _CPU_CONV_FORMS = contextvars.ContextVar("cpu_conv_forms", default=None)
-_NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 LOOP_INVARIANTS = "loop_invariants"  # the collection of the convs of loop-invariant inputs (Conv2d)
 # XLA:CPU compiles convolutions to Eigen's kernels instead of its default YNNPACK fusions.
 _EIGEN_CONVOLUTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
@@ -348,7 +347,7 @@ def _lax_conv2d(x, kernel, strides, padding, dilation):
     if kernel.shape[:2] == (1, 1) and jax.default_backend() == "cpu":
         return _pointwise_conv2d(x, kernel, strides, padding)
     return jax.lax.conv_general_dilated(
-        x, kernel, strides, padding, rhs_dilation=dilation, dimension_numbers=_NHWC_HWIO
+        x, kernel, strides, padding, rhs_dilation=dilation, dimension_numbers=onednn.NHWC_HWIO
     )
 
 

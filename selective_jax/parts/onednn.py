@@ -31,7 +31,7 @@ from jax.extend.mlir.dialects import stablehlo
 from jax.interpreters import batching, mlir
 
 Dtype = Any
-_NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
+NHWC_HWIO = ("NHWC", "HWIO", "NHWC")  # the dimension numbers of every 2D conv here
 _TARGET = "__onednn$convolution"
 PROBE_TOLERANCE = 1e-4  # of the output's scale: float32 rounding apart, a misread config is off by O(1)
 VERIFIED_JAXLIBS = ("0.10.2",)  # read the config as written here (tests/test_onednn.py): probed in process
@@ -98,7 +98,7 @@ def _lowering(ctx, *operands, strides, padding, dilation, with_bias, out_dtype):
 def _reference(x, kernel, *extras, strides, padding, dilation, with_bias, out_dtype):
     """What the primitive computes, as XLA's conv in float32."""
     y = jax.lax.conv_general_dilated(x.astype(jnp.float32), kernel.astype(jnp.float32), strides, padding,
-                                     rhs_dilation=dilation, dimension_numbers=_NHWC_HWIO)
+                                     rhs_dilation=dilation, dimension_numbers=NHWC_HWIO)
     return sum((e.astype(jnp.float32) for e in extras), y).astype(out_dtype)
 
 
@@ -186,7 +186,7 @@ def _probe() -> bool:
                 ours = onednn_conv2d(jnp.asarray(x), jnp.asarray(kernel), strides, padding, dilation,
                                      *(None if v is None else jnp.asarray(v) for v in (b, a)))
                 theirs = jax.lax.conv_general_dilated(x, kernel, strides, padding, rhs_dilation=dilation,
-                                                      dimension_numbers=_NHWC_HWIO)
+                                                      dimension_numbers=NHWC_HWIO)
                 theirs = theirs + sum(v for v in (b, a) if v is not None)
                 error = float(jnp.max(jnp.abs(ours - theirs)) / jnp.max(jnp.abs(theirs)))
                 if not error <= PROBE_TOLERANCE:
