@@ -18,7 +18,7 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from selective_jax.errors import UserError
-from selective_jax.inference import prefer_memory_scheduler, retain_freed_memory
+from selective_jax.inference import prefer_memory_scheduler
 from selective_jax.training import distributed
 from selective_jax.training import trainer as training
 
@@ -78,7 +78,6 @@ def main(argv) -> int:
     # With the per-tap kernel gradients (layers.conv2d) XLA:CPU's concurrency-optimised
     # schedule plans a Selective-RAFT step at 2.8x the memory (14.3 vs 5.1 GiB at 320x736).
     prefer_memory_scheduler()
-    retain_freed_memory()  # every step reuses the last one's memory instead of faulting in new pages
     quiet = not flags.FLAGS["verbosity"].present
     if quiet:
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO

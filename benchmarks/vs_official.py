@@ -177,11 +177,9 @@ def run_official(name: str, row: str, checkout: Path, height: int, width: int, i
 
 
 def run_port(name: str, row: str, height: int, width: int, iters: int, repeats: int, corr: str | None = None) -> dict:
-    from selective_jax.inference import prefer_memory_scheduler, retain_freed_memory
+    from selective_jax.inference import prefer_memory_scheduler
 
     prefer_memory_scheduler()  # as the command-line tools do, before JAX starts its backend
-    if row == "train":
-        retain_freed_memory()  # as train.py does
     import jax
     import numpy as np
 

@@ -21,7 +21,6 @@ import ctypes
 import dataclasses
 import math
 import os
-import platform
 import time
 import warnings
 from pathlib import Path
@@ -56,29 +55,6 @@ def prefer_memory_scheduler() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {MEMORY_SCHEDULER_FLAG}".strip()
-
-
-# glibc's mallopt parameters (malloc.h)
-_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
-
-
-def retain_freed_memory() -> bool:
-    """Have glibc's malloc keep the memory the process frees for its next allocations: one
-    arena for every thread, no mmap for large blocks, no trimming. XLA:CPU allocates a
-    program's temporary buffers anew at every run; glibc serves blocks that large with
-    fresh mmaps, unmapped when freed, and the first write to each 4 KiB page of one is a
-    page fault. A Selective-RAFT training step at 320x736 (4 iterations) took 1.27M minor
-    faults and 4-5 s of system time at every step; retained, 40-15,000 faults and 0.4-0.7 s
-    from the second step on, at the same peak resident memory (5.9 GiB), which the process
-    then keeps until it exits. For a process that runs one program again and again on the
-    same shapes (train.py's steps). Call it before JAX starts its backend: a thread takes
-    its arena at its first allocation. Returns whether it applied (glibc only; elsewhere a
-    no-op)."""
-    if platform.libc_ver()[0] != "glibc":
-        return False
-    mallopt = ctypes.CDLL("libc.so.6").mallopt
-    # Each returns 1 on success; -1 for the trim threshold turns trimming off (mallopt(3)).
-    return all([mallopt(_M_ARENA_MAX, 1) == 1, mallopt(_M_MMAP_MAX, 0) == 1, mallopt(_M_TRIM_THRESHOLD, -1) == 1])
 
 
 # ---------------------------------------------------------------------------- padding

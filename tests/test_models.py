@@ -7,8 +7,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -240,38 +238,6 @@ def test_the_tools_ask_for_the_memory_scheduler_unless_xla_flags_choose(monkeypa
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=true")
     prefer_memory_scheduler()
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_concurrency_optimized_scheduler=true"
-
-
-_PAGE_FAULTS_PER_RUN = """
-import resource, sys
-from selective_jax.inference import retain_freed_memory
-applied = retain_freed_memory() if sys.argv[1] == "retain" else None
-import jax, jax.numpy as jnp
-# A program whose temporary buffers (a scan's input and output) are 64 MiB each.
-program = jax.jit(lambda x: jnp.sum(jnp.cumsum(x * 2.0, axis=0) ** 2))
-x = jnp.ones((16, 2**20), jnp.float32)
-for _ in range(3):
-    program(x).block_until_ready()
-faults = []
-for _ in range(5):
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    program(x).block_until_ready()
-    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
-print(applied, sorted(faults)[2])
-"""
-
-
-def test_retaining_freed_memory_spares_each_run_of_a_program_its_page_faults():
-    """train.py's setting: without it, each run maps its temporary buffers anew and faults in
-    every page (16,384 per 64 MiB); with it, the run reuses the last run's pages (medians of
-    five runs)."""
-    runs = {}
-    for mode in ("default", "retain"):
-        result = subprocess.run([sys.executable, "-c", _PAGE_FAULTS_PER_RUN, mode], capture_output=True, text=True, check=True)
-        applied, median_faults = result.stdout.split()
-        runs[mode] = (applied, int(median_faults))
-    assert runs["default"][0] == "None" and runs["default"][1] >= 16384
-    assert runs["retain"][0] == "True" and runs["retain"][1] < 0.01 * 16384
 
 
 # ------------------------------------------------------------------ baselines' options
