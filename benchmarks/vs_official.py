@@ -20,7 +20,12 @@ Rows, each for Selective-RAFT and Selective-IGEV, random weights and random imag
   the official side runs for hours: ``--timeout`` cuts it off and the row gives a bound;
 * ``train``: one training step at --train-size (320x736), 22 iterations: forward, sequence loss,
   backward, gradient clipping at 1.0, AdamW (the port: its jitted ``train_step``, in the
-  default configuration), median of --repeats steps after one untimed step;
+  default configuration), median of --repeats steps after two untimed ones: the steady state
+  of a training run. The official step keeps taking fresh pages from the kernel until
+  glibc's heap has settled (Selective-RAFT: 5.6 million page faults in its first step, 1.9
+  million and 14 s of system time in its second, none from its fifth; its second step took
+  78.8 s, its third 64.1 s); the port's step takes the same number in every step (XLA:CPU
+  allocates each run's temporaries afresh);
 * ``compile``: the port's compile time of the ``forward`` row's program (rolled iterations)
   at --iters against 4 iterations, in its first two columns (no official figure: PyTorch
   runs eagerly); the ratio is the goal's, at most 1.2x. One process compiles both, once
@@ -64,6 +69,7 @@ FIXTURES = ROOT / "tests" / "fixtures"
 OFFICIAL_FOLDER = {"selective_raft": "Selective-RAFT", "selective_igev": "Selective-IGEV"}
 ROWS = ("forward", "bf16", "train", "compile", "full")
 TRAIN_ITERS, FULL_ITERS, FULL_MAX_DISP, COMPILE_BASE_ITERS = 22, 4, 768, 4
+TRAIN_WARMUP_STEPS = 2  # untimed training steps before the timed ones (the official heap's warm-up)
 
 
 def peak_rss_gib() -> float:
@@ -152,7 +158,7 @@ def run_official(name: str, row: str, checkout: Path, height: int, width: int, i
         model.freeze_bn()
         optimizer = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-5, eps=1e-8)
         target = torch.full((1, 1, height, width), 8.0)
-        for _ in range(repeats + 1):
+        for _ in range(TRAIN_WARMUP_STEPS + repeats):
             start = time.perf_counter()
             optimizer.zero_grad()
             out = model(left, right, iters=iters)
@@ -171,7 +177,7 @@ def run_official(name: str, row: str, checkout: Path, height: int, width: int, i
                 start = time.perf_counter()
                 model(left, right, iters=iters, test_mode=True)
                 times.append(time.perf_counter() - start)
-    timed = times if row == "full" else times[1:]
+    timed = times if row == "full" else times[TRAIN_WARMUP_STEPS if row == "train" else 1:]
     return {"seconds": statistics.median(timed), "peak_gib": peak_rss_gib()}
 
 
@@ -209,12 +215,12 @@ def run_port(name: str, row: str, height: int, width: int, iters: int, repeats: 
         step = trainer.compile_step(state, batch)  # as train.py compiles it
         compile_s = time.perf_counter() - start
         times = []
-        for _ in range(repeats + 1):
+        for _ in range(TRAIN_WARMUP_STEPS + repeats):
             start = time.perf_counter()
             state, metrics = step(state, batch)
             jax.block_until_ready(metrics)
             times.append(time.perf_counter() - start)
-        timed = times[1:]
+        timed = times[TRAIN_WARMUP_STEPS:]
     elif row == "compile":
         Forward(spec, config, COMPILE_BASE_ITERS).compile(variables, left.shape, left.dtype)  # warms JAX's tracing
         seconds = {COMPILE_BASE_ITERS: [], iters: []}
