@@ -1,6 +1,6 @@
 """The port beside the official PyTorch code: forward, bfloat16, training step, full resolution.
 
-    python benchmarks/vs_official.py --official PATH            # every row (about 45 min on 2 cores)
+    python benchmarks/vs_official.py --official PATH            # every row (about 50 min on 2 cores)
     python benchmarks/vs_official.py --official PATH --rows forward full --models selective_raft
 
 PATH is a checkout of github.com/Windsrain/Selective-Stereo (its ``Selective-RAFT`` and
