@@ -158,7 +158,8 @@ def run_official(name: str, row: str, checkout: Path, height: int, width: int, i
         model.freeze_bn()
         optimizer = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-5, eps=1e-8)
         target = torch.full((1, 1, height, width), 8.0)
-        for _ in range(TRAIN_WARMUP_STEPS + repeats):
+        untimed = TRAIN_WARMUP_STEPS
+        for _ in range(untimed + repeats):
             start = time.perf_counter()
             optimizer.zero_grad()
             out = model(left, right, iters=iters)
@@ -171,14 +172,14 @@ def run_official(name: str, row: str, checkout: Path, height: int, width: int, i
     else:
         model.eval()
         autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=row == "bf16")
-        calls = 1 if row == "full" else repeats + 1
+        untimed = 0 if row == "full" else 1
+        calls = untimed + (1 if row == "full" else repeats)
         with torch.no_grad(), autocast:
             for _ in range(calls):
                 start = time.perf_counter()
                 model(left, right, iters=iters, test_mode=True)
                 times.append(time.perf_counter() - start)
-    timed = times if row == "full" else times[TRAIN_WARMUP_STEPS if row == "train" else 1:]
-    return {"seconds": statistics.median(timed), "peak_gib": peak_rss_gib()}
+    return {"seconds": statistics.median(times[untimed:]), "peak_gib": peak_rss_gib()}
 
 
 # ---- the port ----------------------------------------------------------------------------
