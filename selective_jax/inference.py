@@ -17,6 +17,7 @@ not depend on the total). A single count uses the test-mode forward, as the offi
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import dataclasses
 import math
@@ -34,12 +35,16 @@ from selective_jax.convert import load_checkpoint
 from selective_jax.errors import CheckpointError, ConfigError, UserError
 from selective_jax.models.config import compute_dtype
 from selective_jax.models.registry import ModelSpec, get_model_spec
-from selective_jax.parts import layers
+from selective_jax.parts import layers, refinement
 
 PAD_MULTIPLE = 32  # the official evaluation and demo pad to multiples of 32
 
 
 MEMORY_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+# The most the forward keeps of the context's gate convs through its iterations
+# (Selective-RAFT and -IGEV: 47 MiB at 384x512, 343 MiB at 992x1440, 1.37 GiB at
+# 1984x2880, beyond the full-resolution memory goal of #14).
+HOISTED_CONTEXT_MAX_BYTES = 512 * 2**20
 
 
 def prefer_memory_scheduler() -> None:
@@ -202,6 +207,11 @@ class Forward:
     CPU, from 384x512, a float32 forward's convolutions are Eigen's (:func:`~selective_jax.parts.layers.forward_compiler_options`).
     In a sweep, a final refinement (DLNR) applies to the largest count only, as a
     test-mode forward of that count; the smaller counts are the unrefined iterations.
+    With ``hoist_context_convs`` unset, the recurrent units' gate convs of the context
+    run once before the iterations where their outputs take at most
+    :data:`HOISTED_CONTEXT_MAX_BYTES` (:func:`~selective_jax.parts.refinement.hoisting_budget`),
+    else in every iteration, as the official code: the same products summed in another
+    order (Selective-RAFT's float32 forward at 384x512, 32 iterations: 22.8 -> 18.8 s).
     """
 
     def __init__(self, spec: ModelSpec, config: Any, iters: int | Sequence[int], attention: bool = False):
@@ -215,7 +225,8 @@ class Forward:
         self.iters = tuple(sorted(set(iters)))
         self.attention = attention
         self.multiple = padding_multiple(spec, config)
-        self._model = spec.build(config)
+        self._budgeted_hoisting = config.hoist_context_convs is None
+        self._model = spec.build(dataclasses.replace(config, hoist_context_convs=True) if self._budgeted_hoisting else config)
         self._compiled: dict[tuple[tuple[int, ...], str], Any] = {}
         self.compile_seconds: dict[str, float] = {}
 
@@ -261,13 +272,19 @@ class Forward:
     def is_compiled(self, shape: Sequence[int], dtype=np.uint8) -> bool:
         return self._key(shape, dtype) in self._compiled
 
+    def _trace(self, variables, shape: Sequence[int], dtype):
+        """The jitted forward traced for images of ``shape`` and ``dtype``, inside the
+        hoisting budget where the config leaves hoisting unset."""
+        image = jax.ShapeDtypeStruct(tuple(shape), dtype)
+        hoisting = refinement.hoisting_budget(HOISTED_CONTEXT_MAX_BYTES) if self._budgeted_hoisting else contextlib.nullcontext()
+        with hoisting:
+            return jax.jit(self._apply).trace(variables, image, image)
+
     def compile(self, variables, shape: Sequence[int], dtype=np.uint8) -> None:
         """Compile for images of ``shape`` (B, H, W, 3) and ``dtype``, timing it."""
-        image = jax.ShapeDtypeStruct(tuple(shape), dtype)
         start = time.perf_counter()
-        lowered = jax.jit(self._apply).lower(variables, image, image)
         options = layers.forward_compiler_options(*shape[1:3], compute_dtype(self.config.dtype))
-        self._compiled[self._key(shape, dtype)] = lowered.compile(compiler_options=options)
+        self._compiled[self._key(shape, dtype)] = self._trace(variables, shape, dtype).lower().compile(compiler_options=options)
         self.compile_seconds["x".join(map(str, shape[1:3]))] = time.perf_counter() - start
         release_freed_host_memory()
 

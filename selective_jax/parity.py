@@ -28,6 +28,7 @@ import numpy as np
 from flax import traverse_util
 
 from selective_jax.convert import convert_state_dict, flax_target_for
+from selective_jax.inference import Forward
 from selective_jax.models.registry import ModelSpec, get_model_spec
 from selective_jax.training.loss import valid_mask
 
@@ -108,6 +109,19 @@ def _forward_row(name: str, port: np.ndarray, ref: np.ndarray, model: str) -> Ro
     return Row(name, error, tolerance, "forward")
 
 
+def _inference_forward_row(spec: ModelSpec, config, variables, arrays: Mapping[str, np.ndarray], iters: int) -> Row:
+    """Every iteration's disparity as :class:`~selective_jax.inference.Forward` computes it
+    (its own program: the context's gate convs hoisted, XLA's compiler options) against
+    ``disp_up`` (in the official sign); where the last count is refined (DLNR), the
+    iterations before it."""
+    forward = Forward(spec, config, range(1, iters + 1))
+    disparity = forward(variables, arrays["image1"][None].astype(np.float32), arrays["image2"][None].astype(np.float32)).disparity[:, 0]
+    adapter = spec.parity_adapter
+    compared = iters - 1 if adapter.refinement is not None else iters
+    official = adapter.disparity_sign * disparity[:compared]
+    return _forward_row("disp_up (inference.Forward)", official, arrays["disp_up"][:compared], spec.name)
+
+
 def _grad_rows(prefix: str, arrays: Mapping[str, np.ndarray], grads, spec: ModelSpec) -> list[Row]:
     """Rows for the fixture's ``<prefix><official key>`` gradients."""
     flat_grads = traverse_util.flatten_dict(grads)
@@ -151,6 +165,8 @@ def run_parity(fixture: Fixture, dtype: str = "float32", train: bool = True) -> 
     for name, value in port.items():
         if name in arrays:
             rows.append(_forward_row(name, value, arrays[name], spec.name))
+    if dtype == "float32" and "disp_up" in arrays:
+        rows.append(_inference_forward_row(spec, config, variables, arrays, meta["iters"]))
     if adapter.refinement is not None and "refine_in" in arrays:
         refine_in = jnp.asarray(arrays["refine_in"][None], real)
         refine_out = jax.jit(adapter.refinement, static_argnums=0)(model, variables, refine_in, image1, image2)

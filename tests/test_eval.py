@@ -18,7 +18,7 @@ import orbax.checkpoint as ocp
 import pytest
 from flax import traverse_util
 
-from selective_jax import evaluation
+from selective_jax import evaluation, inference
 from selective_jax.convert import save_checkpoint
 from selective_jax.data import frame_io
 from selective_jax.evaluation import (
@@ -280,6 +280,47 @@ def test_sweep_forward_pads_crops_and_matches_separate_runs():
     single = Forward(spec, TINY_RAFT, 2)
     np.testing.assert_allclose(single(variables, padded_left, padded_right).disparity[0][:, 9:54, 13:83],
                                separate[2], atol=1e-3)
+
+
+def _multiply_adds(eqn) -> int:
+    """Of a convolution or matrix product; 0 for anything else."""
+    out = math.prod(eqn.outvars[0].aval.shape)
+    if eqn.primitive.name == "conv_general_dilated":
+        kernel = eqn.invars[1].aval.shape
+        return out * math.prod(kernel) // kernel[eqn.params["dimension_numbers"].rhs_spec[0]]
+    if eqn.primitive.name == "dot_general":
+        (contracting, _), _ = eqn.params["dimension_numbers"]
+        return out * math.prod(eqn.invars[0].aval.shape[d] for d in contracting)
+    return 0
+
+
+def _multiply_adds_in_loops(jaxpr, inside: bool = False) -> int:
+    """The convolutions' and matrix products' multiply-adds inside a jaxpr's scans (any depth)."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += _multiply_adds(eqn) if inside else 0
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (list, tuple)) else [param]:
+                if isinstance(sub, (jax.extend.core.ClosedJaxpr, jax.extend.core.Jaxpr)):
+                    count += _multiply_adds_in_loops(getattr(sub, "jaxpr", sub), inside or eqn.primitive.name == "scan")
+    return count
+
+
+def test_the_forward_convolves_the_context_once_where_its_convs_fit_the_budget(monkeypatch):
+    """``hoist_context_convs`` unset: the forward's iterations leave out the context's share
+    of every gate conv (computed once before them) while those outputs fit
+    ``HOISTED_CONTEXT_MAX_BYTES``; beyond it the iterations are those of the official order."""
+    spec = get_model_spec("selective_raft")
+    variables = random_variables(TINY_RAFT)
+    shape = (1, 64, 96, 3)
+
+    def in_loops(config):
+        return _multiply_adds_in_loops(Forward(spec, config, 2)._trace(variables, shape, np.uint8).jaxpr.jaxpr)
+
+    official_order = in_loops(dataclasses.replace(TINY_RAFT, hoist_context_convs=False, iteration_lowering="lax_scan"))
+    assert in_loops(TINY_RAFT) < official_order
+    monkeypatch.setattr(inference, "HOISTED_CONTEXT_MAX_BYTES", 0)
+    assert in_loops(TINY_RAFT) == official_order
 
 
 def test_the_forward_compiles_large_float32_images_with_eigen_convolutions_the_rest_with_ynnpack():

@@ -113,12 +113,15 @@ class IterativeConfig:
       hoist_context_convs: compute the recurrent units' gate convs of the context (the
         input every iteration shares) once before the iterations (True; the iterations
         are then traced as with "lax_scan"); in every iteration, as the official code
-        (False); or None: True in the training step, False elsewhere. Differentiated,
-        the iterations' gradients of those convs are summed into one input and one
-        kernel gradient each instead of one per iteration (the context is a quarter to
-        a third of a gate's input); a forward would keep them alive through the loop
-        (Selective-IGEV at full resolution: 3 gates x 2 branches of 128-channel maps
-        per level, about 1.4 GB).
+        (False); or None: True in the training step and, where the hoisted outputs take
+        at most ``inference.HOISTED_CONTEXT_MAX_BYTES``, in ``inference.Forward``; False
+        elsewhere. Differentiated, the iterations' gradients of those convs are summed
+        into one input and one kernel gradient each instead of one per iteration (the
+        context is a quarter to a third of a gate's input). A forward computes them once
+        instead of in every iteration (Selective-RAFT's and -IGEV's 32-iteration
+        forwards at 384x512 ran 13-20 % faster) but keeps them alive through the loop
+        (3 gates x 2 branches of 128-channel maps per level: 47 MiB at 384x512, 1.37
+        GiB at full Middlebury resolution).
     """
 
 

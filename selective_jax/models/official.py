@@ -218,10 +218,13 @@ class ParityAdapter:
     ``forward``: (model, variables, image1, image2, iters) -> {fixture name: array in
     the official layout and sign}. ``train_loss``: (model, params, other variables,
     batch, iters, max_disp) -> scalar loss of the official training step.
+    ``disparity_sign``: the sign of the official disparity (the RAFTs predict negative
+    disparity; the port's is positive).
     """
 
     forward: Callable[..., dict[str, np.ndarray]]
     train_loss: Callable[..., jax.Array]
+    disparity_sign: int
     refinement: Callable[..., jax.Array] | None = None
     """DLNR: (model, variables, disp, image1, image2) -> the final refinement alone on a
     disparity in the official sign (the fixture's ``refine_in`` -> ``refine_out``)."""
@@ -353,6 +356,6 @@ def _igev_train_loss(model, params, others, batch, iters, max_disp):
     return jax.jit(lambda params: loss(params, others, batch))(params)
 
 
-RAFT_PARITY = ParityAdapter(_raft_forward, _raft_train_loss)
-DLNR_PARITY = ParityAdapter(_dlnr_forward, _raft_train_loss, _dlnr_refinement)
-IGEV_PARITY = ParityAdapter(_igev_forward, _igev_train_loss)
+RAFT_PARITY = ParityAdapter(_raft_forward, _raft_train_loss, disparity_sign=-1)
+DLNR_PARITY = ParityAdapter(_dlnr_forward, _raft_train_loss, disparity_sign=-1, refinement=_dlnr_refinement)
+IGEV_PARITY = ParityAdapter(_igev_forward, _igev_train_loss, disparity_sign=1)

@@ -18,6 +18,8 @@ step, which computes the recurrent units' convs of the context once before the i
 from __future__ import annotations
 
 import contextlib
+import contextvars
+import math
 from typing import Callable, Iterator
 
 import flax.linen as nn
@@ -27,6 +29,29 @@ import jax.numpy as jnp
 from selective_jax.parts.context import RecurrentContext
 from selective_jax.parts.layers import LOOP_INVARIANTS, Dtype, cpu_conv_forms, prefer_tap_kernel_gradients
 from selective_jax.parts.update import MultiLevelUpdateBlock, UpdateBlockSpec
+
+_HOISTING_MAX_BYTES: contextvars.ContextVar[int | None] = contextvars.ContextVar("hoisting_max_bytes", default=None)
+
+
+@contextlib.contextmanager
+def hoisting_budget(max_bytes: int) -> Iterator[None]:
+    """Refinement loops traced inside hoist the convs of the context
+    (``config.hoist_context_convs``) only where their outputs, alive through the loop,
+    take at most ``max_bytes``; beyond it they convolve the context in every iteration. A
+    trace-time setting (the forward's: ``inference.Forward``)."""
+    token = _HOISTING_MAX_BYTES.set(max_bytes)
+    try:
+        yield
+    finally:
+        _HOISTING_MAX_BYTES.reset(token)
+
+
+def _within_hoisting_budget(invariants) -> bool:
+    budget = _HOISTING_MAX_BYTES.get()
+    if budget is None:
+        return True
+    leaves = jax.tree_util.tree_leaves(invariants)
+    return sum(math.prod(x.shape) * x.dtype.itemsize for x in leaves) <= budget
 
 
 @contextlib.contextmanager
@@ -75,7 +100,8 @@ class _FunctionalScan:
     variables: the same parameters (at the step's path, where nn.scan keeps them too),
     no lifted transform. Initialisation calls the bound step once to build them.
     ``hoist``: a step is first traced for the convs of loop-invariant inputs it stores in
-    :data:`~selective_jax.parts.layers.LOOP_INVARIANTS`, which the iterations then read."""
+    :data:`~selective_jax.parts.layers.LOOP_INVARIANTS`, which the iterations then read
+    (inside :func:`hoisting_budget`, where they fit it)."""
 
     def __init__(self, step: nn.Module, length: int, remat: bool, unroll: bool, hoist: bool = False):
         self.step, self.length, self.remat, self.unroll, self.hoist = step, length, remat, unroll, hoist
@@ -93,7 +119,8 @@ class _FunctionalScan:
         if self.hoist and not self.step.is_initializing():
             # One step traced only for what it stores: the rest of it is dead code.
             _, invariants = unbound.apply(variables, carry, *broadcast, last[0], mutable=[LOOP_INVARIANTS])
-            variables = {**variables, **invariants}
+            if _within_hoisting_budget(invariants):
+                variables = {**variables, **invariants}
 
         def body(carry, is_last):
             return unbound.apply(variables, carry, *broadcast, is_last)
