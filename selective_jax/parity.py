@@ -33,6 +33,7 @@ from selective_jax.models.registry import ModelSpec, get_model_spec
 from selective_jax.training.loss import valid_mask
 
 FORWARD_TOL = 2e-4  # of max(1, max|ref|)
+INFERENCE_FORWARD_ROW = "disp_up (inference.Forward)"  # the row beside the fixture's arrays
 LOSS_RTOL = 1e-4
 GRAD_NORM_RTOL = 1e-3
 GRAD_TOL = 2e-2  # of max|ref|
@@ -119,7 +120,7 @@ def _inference_forward_row(spec: ModelSpec, config, variables, arrays: Mapping[s
     adapter = spec.parity_adapter
     compared = iters - 1 if adapter.refinement is not None else iters
     official = adapter.disparity_sign * disparity[:compared]
-    return _forward_row("disp_up (inference.Forward)", official, arrays["disp_up"][:compared], spec.name)
+    return _forward_row(INFERENCE_FORWARD_ROW, official, arrays["disp_up"][:compared], spec.name)
 
 
 def _grad_rows(prefix: str, arrays: Mapping[str, np.ndarray], grads, spec: ModelSpec) -> list[Row]:

@@ -47,7 +47,7 @@ def test_dlnr_passes_every_parity_row(rows):
 
 
 def test_dlnr_parity_covers_every_array_of_the_fixture(fixture, rows):
-    assert set(fixture.arrays) - set(INPUTS) == {row.name for row in rows}
+    assert set(fixture.arrays) - set(INPUTS) | {parity.INFERENCE_FORWARD_ROW} == {row.name for row in rows}
 
 
 def test_dlnr_fixture_arch_is_the_registered_default(fixture):

@@ -59,7 +59,7 @@ def test_every_parity_row_passes(parity_rows):
 
 def test_parity_covers_every_array_of_the_fixture(parity_rows, igev_fixture):
     compared = {row.name for row in parity_rows}
-    assert set(igev_fixture.arrays) - set(INPUTS) == compared
+    assert set(igev_fixture.arrays) - set(INPUTS) | {parity.INFERENCE_FORWARD_ROW} == compared
 
 
 def test_fixture_arch_is_the_default_config(igev_fixture):

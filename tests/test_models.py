@@ -53,7 +53,7 @@ def test_baselines_pass_every_parity_row(baseline):
 
 def test_baseline_parity_covers_every_array_of_the_fixture(baseline):
     fixture, rows = baseline
-    assert set(fixture.arrays) - set(INPUTS) == {row.name for row in rows}
+    assert set(fixture.arrays) - set(INPUTS) | {parity.INFERENCE_FORWARD_ROW} == {row.name for row in rows}
 
 
 @pytest.mark.parametrize("name", BASELINES)

@@ -51,7 +51,7 @@ def test_parity_covers_every_array_the_model_produces(parity_rows, raft_fixture)
     produced = {
         k for k in raft_fixture.arrays if k not in ("image1", "image2", "disp_gt", "valid_gt")
     }
-    assert produced <= compared
+    assert produced | {parity.INFERENCE_FORWARD_ROW} <= compared
 
 
 def test_parity_detects_a_wrong_parameter(raft_fixture):
