@@ -42,8 +42,9 @@ PAD_MULTIPLE = 32  # the official evaluation and demo pad to multiples of 32
 
 MEMORY_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 # The most the forward keeps of the context's gate convs through its iterations
-# (Selective-RAFT and -IGEV: 47 MiB at 384x512, 343 MiB at 992x1440, 1.37 GiB at
-# 1984x2880, beyond the full-resolution memory goal of #14).
+# (Selective-RAFT and -IGEV: 47 MiB at 384x512, 343 MiB at 992x1440; at 1984x2880
+# 1.37 GiB, which the full-resolution forward, held to half the official code's memory,
+# cannot spare).
 HOISTED_CONTEXT_MAX_BYTES = 512 * 2**20
 
 
