@@ -294,16 +294,15 @@ def _multiply_adds(eqn) -> int:
     return 0
 
 
-def _multiply_adds_in_loops(jaxpr, inside: bool = False) -> int:
-    """The convolutions' and matrix products' multiply-adds inside a jaxpr's scans (any depth)."""
-    count = 0
+def equations_in_loops(jaxpr, inside: bool = False):
+    """The equations of a jaxpr inside its scans (any depth)."""
     for eqn in jaxpr.eqns:
-        count += _multiply_adds(eqn) if inside else 0
+        if inside:
+            yield eqn
         for param in eqn.params.values():
             for sub in param if isinstance(param, (list, tuple)) else [param]:
                 if isinstance(sub, (jax.extend.core.ClosedJaxpr, jax.extend.core.Jaxpr)):
-                    count += _multiply_adds_in_loops(getattr(sub, "jaxpr", sub), inside or eqn.primitive.name == "scan")
-    return count
+                    yield from equations_in_loops(getattr(sub, "jaxpr", sub), inside or eqn.primitive.name == "scan")
 
 
 def test_the_forward_convolves_the_context_once_where_its_convs_fit_the_budget(monkeypatch):
@@ -315,7 +314,8 @@ def test_the_forward_convolves_the_context_once_where_its_convs_fit_the_budget(m
     shape = (1, 64, 96, 3)
 
     def in_loops(config):
-        return _multiply_adds_in_loops(Forward(spec, config, 2)._trace(variables, shape, np.uint8).jaxpr.jaxpr)
+        jaxpr = Forward(spec, config, 2)._trace(variables, shape, np.uint8).jaxpr.jaxpr
+        return sum(map(_multiply_adds, equations_in_loops(jaxpr)))
 
     official_order = in_loops(dataclasses.replace(TINY_RAFT, hoist_context_convs=False, iteration_lowering="lax_scan"))
     assert in_loops(TINY_RAFT) < official_order

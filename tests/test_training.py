@@ -21,7 +21,7 @@ from selective_jax.models.registry import get_model_spec
 from selective_jax.parts import layers
 from selective_jax.training import trainer as training
 from selective_jax.training.loss import sequence_loss
-from tests.test_eval import random_variables
+from tests.test_eval import equations_in_loops, random_variables
 from tests.test_models import _convolutions_by_kernel_gradient
 
 SELECTIVE_RAFT = get_model_spec("selective_raft")
@@ -160,16 +160,9 @@ def test_the_training_step_takes_per_tap_kernel_gradients_on_cpu(monkeypatch):
     assert (every["xla_kernel_gradients"] == 0) is (jax.default_backend() == "cpu"), every
 
 
-def _convolutions_in_loops(jaxpr, inside: bool = False) -> int:
+def _convolutions_in_loops(jaxpr) -> int:
     """The convolutions of a jaxpr inside its scans (any depth)."""
-    count = 0
-    for eqn in jaxpr.eqns:
-        count += inside and eqn.primitive.name == "conv_general_dilated"
-        for param in eqn.params.values():
-            for sub in param if isinstance(param, (list, tuple)) else [param]:
-                if isinstance(sub, (jax.extend.core.ClosedJaxpr, jax.extend.core.Jaxpr)):
-                    count += _convolutions_in_loops(getattr(sub, "jaxpr", sub), inside or eqn.primitive.name == "scan")
-    return count
+    return sum(eqn.primitive.name == "conv_general_dilated" for eqn in equations_in_loops(jaxpr))
 
 
 def test_the_training_step_convolves_the_context_once_before_the_iterations():
