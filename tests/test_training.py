@@ -160,6 +160,15 @@ def test_the_training_step_takes_per_tap_kernel_gradients_on_cpu(monkeypatch):
     assert (every["xla_kernel_gradients"] == 0) is (jax.default_backend() == "cpu"), every
 
 
+def test_the_training_step_compiles_with_the_training_compiler_options(monkeypatch):
+    """XLA gets ``training_compiler_options`` (on CPU its 512-bit vectors): one it does not
+    know, it refuses when the step compiles."""
+    monkeypatch.setattr(training, "training_compiler_options", lambda: {"xla_no_such_option": 1})
+    trainer, state = _tiny_trainer()
+    with pytest.raises(Exception, match="No such compile option: 'xla_no_such_option'"):
+        trainer.compile_step(state, trainer.global_batch(_synthetic_batch(0)))
+
+
 def _convolutions_in_loops(jaxpr) -> int:
     """The convolutions of a jaxpr inside its scans (any depth)."""
     return sum(eqn.primitive.name == "conv_general_dilated" for eqn in equations_in_loops(jaxpr))

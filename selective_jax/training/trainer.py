@@ -176,6 +176,19 @@ def step_taps_min_macs(n_devices: int) -> int:
     return layers.STEP_TAPS_MIN_MACS if n_devices == 1 else 0
 
 
+def training_compiler_options() -> dict[str, int] | None:
+    """XLA's options for the training step: on CPU, LLVM vectorises XLA's generated loops
+    (the fusions: a quarter of the step's CPU time) 512 bits wide where the CPU has
+    AVX-512, instead of XLA:CPU's default 256 (None elsewhere). Measured on a 2-core Zen 4
+    VM only, steps at 320x736 compiled both ways from one lowering and run alternately
+    (medians): 8 iterations, Selective-RAFT 38.9 against 41.8 s (four rounds),
+    Selective-IGEV 37.6 against 42.9 s (three); 22, Selective-RAFT 71.8 against 83.6 s
+    (three, a slow hour, round ratios 0.75-1.16). Compiling takes longer (Selective-RAFT at
+    22 iterations: 187 against 158 s). XLA's fast-math option beside it was not faster
+    (8 iterations: 43.9 s) and reassociates sums."""
+    return {"xla_cpu_prefer_vector_width": 512} if jax.default_backend() == "cpu" else None
+
+
 def training_model_config(model_config: Any) -> Any:
     """The architecture the training step compiles: ``unroll_iterations=None`` resolved
     for the backend (unrolled on CPU, whose rolled-loop convolution gradients are slow),
@@ -215,6 +228,7 @@ class Trainer:
             in_shardings=(self.replicated, self.data_sharding),
             out_shardings=(self.replicated, self.replicated),
             donate_argnums=0,
+            compiler_options=training_compiler_options(),
         )
 
     def compile_step(self, state: TrainState, batch: Mapping[str, jax.Array]):
