@@ -228,7 +228,6 @@ class Trainer:
             in_shardings=(self.replicated, self.data_sharding),
             out_shardings=(self.replicated, self.replicated),
             donate_argnums=0,
-            compiler_options=training_compiler_options(),
         )
 
     def compile_step(self, state: TrainState, batch: Mapping[str, jax.Array]):
@@ -236,8 +235,10 @@ class Trainer:
         compiler's freed memory then returned to the system
         (:func:`~selective_jax.inference.release_freed_host_memory`): compiling
         Selective-IGEV's 22-iteration CPU step leaves 2.4 GiB free in the C heap, on top of
-        which the step's 15.4 GiB of buffers would otherwise be placed."""
-        compiled = self.step.lower(state, batch).compile()
+        which the step's 15.4 GiB of buffers would otherwise be placed. It compiles with
+        :func:`training_compiler_options` (given here, not to the jit: a jit with options
+        cannot be traced inside another, as the tests' jaxprs of ``step`` are)."""
+        compiled = self.step.lower(state, batch).compile(compiler_options=training_compiler_options())
         release_freed_host_memory()
         return compiled
 
