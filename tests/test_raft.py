@@ -284,6 +284,64 @@ def test_conv_kernel_gradient_by_taps_is_the_convolutions_gradient(
     np.testing.assert_array_equal(np.asarray(x_grad_taps), np.asarray(x_grad_xla))
 
 
+@pytest.mark.parametrize("form", ["per_tap", "patches", "patches_by_rows"])
+@pytest.mark.parametrize(
+    "part_channels, out_channels, kernel, stride, padding, dilation",
+    [
+        ((3, 4, 2), 4, (3, 3), (1, 1), ((1, 1), (1, 1)), (1, 1)),  # patches of the output gradient
+        ((3, 4, 2), 12, (3, 3), (1, 1), ((1, 1), (1, 1)), (1, 1)),  # ... of the input parts
+        ((5, 4), 3, (3, 5), (1, 1), ((0, 1), (2, 1)), (1, 1)),
+        ((5, 4), 3, (3, 3), (1, 1), ((2, 2), (2, 2)), (2, 2)),
+        ((5, 4), 3, (3, 3), (2, 1), ((1, 0), (0, 1)), (1, 1)),
+        ((3, 4), 2, (1, 1), (1, 1), ((0, 0), (0, 0)), (1, 1)),
+    ],
+)
+def test_conv_of_parts_kernel_gradient_by_taps_is_the_convolutions_gradient(
+    monkeypatch, form, part_channels, out_channels, kernel, stride, padding, dilation
+):
+    """A conv of parts (a recurrent gate's) under the "taps" kernel gradient takes one
+    kernel gradient for its whole kernel, the parts side by side (one loop of patches, not
+    one per part), against a float64 numpy sum over the concatenation's tap windows; the
+    forward and the parts' input gradients are those of the parts' XLA convolutions."""
+    from selective_jax.parts import layers
+
+    monkeypatch.setattr(layers, "PATCH_MAX_COLUMNS", 0 if form == "per_tap" else layers.PATCH_MAX_COLUMNS)
+    monkeypatch.setattr(layers, "PATCH_BLOCK_BYTES", 1 if form == "patches_by_rows" else layers.PATCH_BLOCK_BYTES)
+    rng = np.random.default_rng(5)
+    parts = [rng.standard_normal((2, 11, 13, c)) for c in part_channels]
+    weight = rng.standard_normal((*kernel, sum(part_channels), out_channels))
+    inputs = tuple(jnp.asarray(x, jnp.float32) for x in parts), jnp.asarray(weight, jnp.float32)
+
+    def convolve(parts, w):
+        return layers.conv2d_of_concatenated(parts, w, stride, padding, dilation)
+
+    out_grad = rng.standard_normal(jax.eval_shape(convolve, *inputs).shape)
+
+    def run(taps):
+        def gradients():
+            with layers.prefer_tap_kernel_gradients(taps):
+                outputs, vjp = jax.vjp(convolve, *inputs)
+                return outputs, *vjp(jnp.asarray(out_grad, jnp.float32))
+
+        loops = str(jax.make_jaxpr(gradients)()).count("scan[")
+        return loops, jax.jit(gradients)()
+
+    taps_loops, (y_taps, x_grads_taps, kernel_grad_taps) = run(True)
+    _, (y_xla, x_grads_xla, _) = run(False)
+    assert taps_loops == (form != "per_tap" and kernel != (1, 1))
+    padded = np.pad(np.concatenate(parts, axis=-1), ((0, 0), *padding, (0, 0)))
+    out_h, out_w = out_grad.shape[1:3]
+    expected = np.zeros_like(weight)
+    for i, j in np.ndindex(*kernel):
+        top, left = i * dilation[0], j * dilation[1]
+        window = padded[:, top:top + stride[0] * (out_h - 1) + 1:stride[0], left:left + stride[1] * (out_w - 1) + 1:stride[1]]
+        expected[i, j] = np.einsum("nhwc,nhwo->co", window, out_grad)
+    np.testing.assert_allclose(np.asarray(kernel_grad_taps), expected, atol=2e-6 * np.abs(expected).max())
+    np.testing.assert_array_equal(np.asarray(y_taps), np.asarray(y_xla))
+    for got, want in zip(x_grads_taps, x_grads_xla):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
 @pytest.mark.parametrize("stride, padding", [((1, 1), ((0, 0), (0, 0))), ((2, 2), ((0, 0), (0, 0))), ((2, 1), ((1, 0), (0, 2)))])
 def test_cpu_pointwise_conv_is_a_matrix_product_with_the_convolutions_values(stride, padding):
     """On CPU a 1x1 conv is a product over the channels (``layers._pointwise_conv2d``; no

@@ -30,8 +30,8 @@ NORM_EPS = 1e-5  # PyTorch's default eps for BatchNorm2d / InstanceNorm2d.
 CONV3D_LOWERINGS = ("auto", "conv3d", "conv2d")
 CONV3D_BLOCK_BYTES = 256 * 2**20  # the planes of output (per batch item) a "conv2d"-lowered 3D conv computes at once
 KERNEL_GRADIENTS = ("auto", "xla", "taps")
-PATCH_MAX_COLUMNS = 3456  # kernel taps x input channels (3x3 x 384) up to which "taps" takes its patches form
-PATCH_BLOCK_BYTES = 4 * 2**20  # the input patches one step of that form builds
+PATCH_MAX_COLUMNS = 3456  # kernel taps x the windowed operand's channels (3x3 x 384) up to which "taps" takes its patches form
+PATCH_BLOCK_BYTES = 4 * 2**20  # the patches one step of that form builds
 IN_PLACE_MIN_BYTES = 128 * 2**20  # the maps from which same-shape convs, map_rows and norms go by blocks of rows
 IN_PLACE_BLOCK_BYTES = 32 * 2**20  # the rows of such a map one step takes
 STEP_TAPS_MIN_MACS = 2**24  # kernel-gradient multiply-adds from which a one-device training step's convs take "taps"
@@ -332,13 +332,27 @@ def _conv2d_by_parts(inputs, kernel, bias, strides, padding, dilation):
     products per output pixel as the conv of their concatenation, summed in another order.
     The kernel rows of every input after the first depend on the sum so far (:func:`after`):
     one partial output is alive at a time, and inside a loop a constant input's conv (the
-    context's) is not hoisted out of it, its output alive across the loop."""
+    context's) is not hoisted out of it, its output alive across the loop. Where the
+    kernel gradient is "taps" (:func:`resolve_kernel_gradient`, for the whole conv's
+    size), one for the whole kernel (:func:`_conv2d_parts_tap_gradient`)."""
+    macs = [_kernel_gradient_macs(x, rows, strides, padding, dilation)
+            for x, rows in zip(inputs, _kernel_rows(kernel, [x.shape[-1] for x in inputs]))]
+    if resolve_kernel_gradient("auto", None if None in macs else sum(macs)) == "taps":
+        total = _conv2d_parts_tap_gradient(tuple(inputs), kernel, strides, padding, dilation)
+    else:
+        total = _sum_of_part_convs(inputs, kernel, _lax_conv2d, strides, padding, dilation)
+    return total if bias is None else map_rows(jnp.add, total, bias.reshape(1, 1, 1, -1))
+
+
+def _sum_of_part_convs(inputs, kernel, part_conv, strides, padding, dilation):
+    """``part_conv(x, rows, ...)`` of each input and its kernel rows, summed in order, each
+    after the sum before it (:func:`_conv2d_by_parts`)."""
     total = None
     for x, part in zip(inputs, _kernel_rows(kernel, [x.shape[-1] for x in inputs])):
         part = part if total is None else after(part, total)
-        y = _whole_conv2d(x, part, strides, padding, dilation)(x, part, None)
+        y = part_conv(x, part, strides, padding, dilation)
         total = y if total is None else map_rows(jnp.add, total, y)
-    return total if bias is None else map_rows(jnp.add, total, bias.reshape(1, 1, 1, -1))
+    return total
 
 
 def _lax_conv2d(x, kernel, strides, padding, dilation):
@@ -509,12 +523,60 @@ def _conv2d_tap_gradient_fwd(x, kernel, strides, padding, dilation):
 
 def _conv2d_tap_gradient_bwd(strides, padding, dilation, residuals, out_grad):
     x, kernel = residuals
-    _, input_vjp = jax.vjp(lambda x: _lax_conv2d(x, kernel, strides, padding, dilation), x)
-    (x_grad,) = input_vjp(out_grad)
-    kh, kw, in_channels, _ = kernel.shape
-    few_channels = 1 < kh * kw and kh * kw * in_channels <= PATCH_MAX_COLUMNS
-    kernel_gradient = _kernel_gradient_by_patches if few_channels else _kernel_gradient_by_taps
-    return x_grad, kernel_gradient(x, out_grad, kernel.shape, strides, padding, dilation).astype(kernel.dtype)
+    (x_grad,) = _input_gradients((x,), kernel, strides, padding, dilation, out_grad)
+    return x_grad, _tap_kernel_gradient((x,), out_grad, kernel.shape, strides, padding, dilation).astype(kernel.dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv2d_parts_tap_gradient(inputs, kernel, strides, padding, dilation):
+    """The conv of ``inputs`` concatenated, by parts (:func:`_conv2d_by_parts`), whose
+    kernel gradient is "taps": one for the whole kernel (:func:`_tap_kernel_gradient`), the
+    parts sharing their output gradient, which each part's own would cut into windows
+    again."""
+    return _sum_of_part_convs(inputs, kernel, _lax_conv2d, strides, padding, dilation)
+
+
+def _conv2d_parts_tap_gradient_fwd(inputs, kernel, strides, padding, dilation):
+    return _conv2d_parts_tap_gradient(inputs, kernel, strides, padding, dilation), (inputs, kernel)
+
+
+def _conv2d_parts_tap_gradient_bwd(strides, padding, dilation, residuals, out_grad):
+    inputs, kernel = residuals
+    x_grads = _input_gradients(inputs, kernel, strides, padding, dilation, out_grad)
+    kernel_grad = _tap_kernel_gradient(inputs, out_grad, kernel.shape, strides, padding, dilation)
+    return tuple(x_grads), kernel_grad.astype(kernel.dtype)
+
+
+_conv2d_parts_tap_gradient.defvjp(_conv2d_parts_tap_gradient_fwd, _conv2d_parts_tap_gradient_bwd)
+
+
+def _input_gradients(inputs, kernel, strides, padding, dilation, out_grad) -> list[jax.Array]:
+    """XLA's input gradient of each input's conv with its rows of ``kernel``."""
+    grads = []
+    for x, rows in zip(inputs, _kernel_rows(kernel, [x.shape[-1] for x in inputs])):
+        _, input_vjp = jax.vjp(lambda x, rows=rows: _lax_conv2d(x, rows, strides, padding, dilation), x)
+        grads.append(input_vjp(out_grad)[0])
+    return grads
+
+
+def _shifts_out_grad(strides, in_channels: int, out_channels: int) -> bool:
+    """Whether a kernel gradient cuts its per-tap windows from the output gradient (a
+    stride-1 conv that narrows: fewer channels to copy) rather than from the input."""
+    return strides == (1, 1) and out_channels < in_channels
+
+
+def _tap_kernel_gradient(inputs, out_grad, kernel_shape, strides, padding, dilation):
+    """The "taps" kernel gradient of the conv of ``inputs`` concatenated (their channels
+    in order, ``kernel_shape`` the whole kernel's): by patches where the windowed operand's
+    taps x channels are at most ``PATCH_MAX_COLUMNS``, else one product per tap and input."""
+    kh, kw, in_channels, out_channels = kernel_shape
+    windowed = out_channels if _shifts_out_grad(strides, in_channels, out_channels) else in_channels
+    if 1 < kh * kw and kh * kw * windowed <= PATCH_MAX_COLUMNS:
+        return _kernel_gradient_by_patches(inputs, out_grad, kernel_shape, strides, padding, dilation)
+    return jnp.concatenate([
+        _kernel_gradient_by_taps(x, out_grad, (kh, kw, x.shape[-1], out_channels), strides, padding, dilation)
+        for x in inputs
+    ], axis=2)
 
 
 def _pad_spatial(array, pads):
@@ -543,7 +605,7 @@ def _kernel_gradient_by_taps(x, out_grad, kernel_shape, strides, padding, dilati
             yield _strided_window(padded, top, left, size, step)
 
     taps = [(i * dilation[0], j * dilation[1]) for i in range(kh) for j in range(kw)]
-    shift_out_grad = strides == (1, 1) and out_channels < in_channels
+    shift_out_grad = _shifts_out_grad(strides, in_channels, out_channels)
     if shift_out_grad:
         # out_grad[q - tap + pad_lo], zero outside the output, for every input pixel q.
         low = [(k - 1) * d - p[0] for k, d, p in zip((kh, kw), dilation, padding)]
@@ -563,35 +625,59 @@ def _kernel_gradient_by_taps(x, out_grad, kernel_shape, strides, padding, dilati
     return jnp.stack(products).reshape(kh, kw, out_channels, in_channels).transpose(0, 1, 3, 2)
 
 
-def _kernel_gradient_by_patches(x, out_grad, kernel_shape, strides, padding, dilation):
-    """:func:`_kernel_gradient_by_taps` where kernel taps x input channels are at most
-    ``PATCH_MAX_COLUMNS`` (few input channels per tap): a loop over
-    blocks of output rows, each one product of the block's output gradient and its
-    input patches (every tap's window side by side, ``PATCH_BLOCK_BYTES`` at most), summed.
+def _kernel_gradient_by_patches(inputs, out_grad, kernel_shape, strides, padding, dilation):
+    """:func:`_kernel_gradient_by_taps` of the conv of ``inputs`` concatenated, where the
+    windowed operand's kernel taps x channels are at most ``PATCH_MAX_COLUMNS``: a loop
+    over blocks of rows, each one product of the windowed operand's patches (every tap's
+    window side by side, ``PATCH_BLOCK_BYTES`` at most) and the other operand's block,
+    summed. The windows are cut from the output gradient where the conv narrows
+    (:func:`_shifts_out_grad`: ``out_grad[q - tap]`` against ``x[q]``, blocks of input rows),
+    else from the input (blocks of output rows); the inputs are concatenated block by block.
     A per-tap product with few channels on both sides runs far below the CPU's speed
     (a 7x7 3 -> 64 convolution at 320x736: 0.7 s against 0.09 s; 3x3 64 -> 64: 0.7 against
-    0.4 s), and so does one of 128 (3x3 128 -> 128 at 80x184: 74-76 against 34-53 ms;
-    384 -> 128: 126 against 113 ms; 512 -> 128: 159 against 163-230 ms, left per tap); all
-    patches at once would be the input times the taps in memory (and ran slower: 96 ms)."""
+    0.4 s), and so does one of 128 (3x3 128 -> 128 at 80x184: 74-76 against 34-53 ms);
+    all patches at once would be the operand times the taps in memory (and ran slower: 96
+    ms). Patches of the output gradient serve a conv by parts at once: a recurrent gate's
+    3x3 conv of three 128-channel parts to 128 at 80x184, 105-115 ms as three kernel
+    gradients by input patches against 82-84 ms; 512 -> 128, 125-138 ms per tap against
+    106-111 ms."""
     kh, kw, in_channels, out_channels = kernel_shape
     batch, out_h, out_w, _ = out_grad.shape
-    accumulate = jnp.promote_types(x.dtype, jnp.float32)
-    padded = _pad_spatial(x, padding)
-    row_bytes = batch * out_w * kh * kw * in_channels * x.dtype.itemsize
-    rows = max([r for r in range(1, out_h + 1) if out_h % r == 0 and r * row_bytes <= PATCH_BLOCK_BYTES] or [1])
-    span = strides[0] * (rows - 1) + dilation[0] * (kh - 1) + 1  # the padded input rows one block reads
+    _, in_h, in_w, _ = inputs[0].shape
+    accumulate = jnp.promote_types(inputs[0].dtype, jnp.float32)
+    shift_out_grad = _shifts_out_grad(strides, in_channels, out_channels)
+    if shift_out_grad:
+        # Tap (i, j) meets out_grad[q - tap + pad_lo] at input pixel q: the padded output
+        # gradient's rows from (kh - 1 - i) * dilation on, for each block of input rows.
+        low = [(k - 1) * d - p[0] for k, d, p in zip((kh, kw), dilation, padding)]
+        high = [p[0] + n - m for p, n, m in zip(padding, (in_h, in_w), (out_h, out_w))]
+        windowed, fixed = (_pad_spatial(out_grad, tuple(zip(low, high))),), inputs
+        block_h, block_w, step, channels = in_h, in_w, (1, 1), out_channels
+        offsets = [((kh - 1 - i) * dilation[0], (kw - 1 - j) * dilation[1]) for i in range(kh) for j in range(kw)]
+    else:
+        windowed, fixed = tuple(_pad_spatial(x, padding) for x in inputs), (out_grad,)
+        block_h, block_w, step, channels = out_h, out_w, strides, in_channels
+        offsets = [(i * dilation[0], j * dilation[1]) for i in range(kh) for j in range(kw)]
+    row_bytes = batch * block_w * kh * kw * channels * out_grad.dtype.itemsize
+    rows = max([r for r in range(1, block_h + 1) if block_h % r == 0 and r * row_bytes <= PATCH_BLOCK_BYTES] or [1])
+    span = step[0] * (rows - 1) + dilation[0] * (kh - 1) + 1  # the windowed operand's rows one block reads
+
+    def concatenated(arrays):
+        return arrays[0] if len(arrays) == 1 else jnp.concatenate(arrays, axis=-1)
 
     def add_block(index, total):
-        inputs = jax.lax.dynamic_slice_in_dim(padded, index * rows * strides[0], span, axis=1)
-        grads = jax.lax.dynamic_slice_in_dim(out_grad, index * rows, rows, axis=1).reshape(-1, out_channels)
-        windows = [
-            _strided_window(inputs, i * dilation[0], j * dilation[1], (rows, out_w), strides)
-            for i in range(kh) for j in range(kw)
-        ]
-        patches = jnp.concatenate(windows, axis=-1).reshape(-1, kh * kw * in_channels)
-        return total + jax.lax.dot_general(grads, patches, (((0,), (0,)), ((), ())), preferred_element_type=accumulate)
+        block = concatenated([jax.lax.dynamic_slice_in_dim(a, index * rows * step[0], span, axis=1) for a in windowed])
+        others = concatenated([jax.lax.dynamic_slice_in_dim(a, index * rows, rows, axis=1) for a in fixed])
+        windows = [_strided_window(block, top, left, (rows, block_w), step) for top, left in offsets]
+        patches = jnp.concatenate(windows, axis=-1).reshape(-1, kh * kw * channels)
+        others = others.reshape(-1, others.shape[-1])
+        lhs, rhs = (patches, others) if shift_out_grad else (others, patches)
+        return total + jax.lax.dot_general(lhs, rhs, (((0,), (0,)), ((), ())), preferred_element_type=accumulate)
 
-    total = jax.lax.fori_loop(0, out_h // rows, add_block, jnp.zeros((out_channels, kh * kw * in_channels), accumulate))
+    shape = (kh * kw * out_channels, in_channels) if shift_out_grad else (out_channels, kh * kw * in_channels)
+    total = jax.lax.fori_loop(0, block_h // rows, add_block, jnp.zeros(shape, accumulate))
+    if shift_out_grad:
+        return total.reshape(kh, kw, out_channels, in_channels).transpose(0, 1, 3, 2)
     return total.reshape(out_channels, kh, kw, in_channels).transpose(1, 2, 3, 0)
 
 
