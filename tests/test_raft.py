@@ -246,10 +246,10 @@ def test_config_json_round_trip():
 def test_conv_kernel_gradient_by_taps_is_the_convolutions_gradient(
     monkeypatch, form, in_channels, out_channels, kernel, stride, padding, dilation
 ):
-    """The "taps" kernel gradient (CPU's training default), per tap or by input patches
-    (all at once, or one output row at a time), against a float64 numpy sum of the input
-    window each tap meets times the output gradient; the input gradient and the forward
-    are XLA's own, so equal to the "xla" lowering's."""
+    """The "taps" kernel gradient (CPU's training default), per tap or by patches (of the
+    input, or of the output gradient where the conv narrows; all at once, or one row at a
+    time), against a float64 numpy sum of the input window each tap meets times the output
+    gradient; the input gradient and the forward are XLA's own, so equal to the "xla" lowering's."""
     from selective_jax.parts import layers
 
     monkeypatch.setattr(layers, "PATCH_MAX_COLUMNS", 0 if form == "per_tap" else layers.PATCH_MAX_COLUMNS)
