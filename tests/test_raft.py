@@ -229,6 +229,19 @@ def test_config_json_round_trip():
     assert RAFTConfig(**json.loads(json.dumps(config.__dict__))) == config
 
 
+def windowed_kernel_gradient(x, out_grad, kernel, stride, padding, dilation):
+    """A 2D conv's kernel gradient in float64: per tap, the (padded, strided) input window
+    it meets times the output gradient, summed over batch and pixels."""
+    padded = np.pad(x, ((0, 0), *padding, (0, 0)))
+    out_h, out_w = out_grad.shape[1:3]
+    expected = np.zeros((*kernel, x.shape[-1], out_grad.shape[-1]))
+    for i, j in np.ndindex(*kernel):
+        top, left = i * dilation[0], j * dilation[1]
+        window = padded[:, top:top + stride[0] * (out_h - 1) + 1:stride[0], left:left + stride[1] * (out_w - 1) + 1:stride[1]]
+        expected[i, j] = np.einsum("nhwc,nhwo->co", window, out_grad)
+    return expected
+
+
 @pytest.mark.parametrize("form", ["per_tap", "patches", "patches_by_rows"])
 @pytest.mark.parametrize(
     "in_channels, out_channels, kernel, stride, padding, dilation",
@@ -270,13 +283,7 @@ def test_conv_kernel_gradient_by_taps_is_the_convolutions_gradient(
 
     y_taps, x_grad_taps, kernel_grad_taps = run("taps")
     y_xla, x_grad_xla, kernel_grad_xla = run("xla")
-    padded = np.pad(x, ((0, 0), *padding, (0, 0)))
-    out_h, out_w = out_grad.shape[1:3]
-    expected = np.zeros_like(weight)
-    for i, j in np.ndindex(*kernel):
-        top, left = i * dilation[0], j * dilation[1]
-        window = padded[:, top:top + stride[0] * (out_h - 1) + 1:stride[0], left:left + stride[1] * (out_w - 1) + 1:stride[1]]
-        expected[i, j] = np.einsum("nhwc,nhwo->co", window, out_grad)
+    expected = windowed_kernel_gradient(x, out_grad, kernel, stride, padding, dilation)
     scale = np.abs(expected).max()
     np.testing.assert_allclose(np.asarray(kernel_grad_taps), expected, atol=2e-6 * scale)
     np.testing.assert_allclose(np.asarray(kernel_grad_xla), expected, atol=2e-6 * scale)
@@ -329,13 +336,7 @@ def test_conv_of_parts_kernel_gradient_by_taps_is_the_convolutions_gradient(
     taps_loops, (y_taps, x_grads_taps, kernel_grad_taps) = run(True)
     _, (y_xla, x_grads_xla, _) = run(False)
     assert taps_loops == (form != "per_tap" and kernel != (1, 1))
-    padded = np.pad(np.concatenate(parts, axis=-1), ((0, 0), *padding, (0, 0)))
-    out_h, out_w = out_grad.shape[1:3]
-    expected = np.zeros_like(weight)
-    for i, j in np.ndindex(*kernel):
-        top, left = i * dilation[0], j * dilation[1]
-        window = padded[:, top:top + stride[0] * (out_h - 1) + 1:stride[0], left:left + stride[1] * (out_w - 1) + 1:stride[1]]
-        expected[i, j] = np.einsum("nhwc,nhwo->co", window, out_grad)
+    expected = windowed_kernel_gradient(np.concatenate(parts, axis=-1), out_grad, kernel, stride, padding, dilation)
     np.testing.assert_allclose(np.asarray(kernel_grad_taps), expected, atol=2e-6 * np.abs(expected).max())
     np.testing.assert_array_equal(np.asarray(y_taps), np.asarray(y_xla))
     for got, want in zip(x_grads_taps, x_grads_xla):

@@ -392,7 +392,7 @@ def _whole_conv2d(x, kernel, strides, padding, dilation, kernel_gradient="auto")
 
 def _conv2d_whole(x, kernel, bias, strides, padding, dilation, kernel_gradient):
     if kernel_gradient == "taps":
-        y = _conv2d_tap_gradient(x, kernel, strides, padding, dilation)
+        y = _conv2d_parts_tap_gradient((x,), kernel, strides, padding, dilation)
     else:
         y = _lax_conv2d(x, kernel, strides, padding, dilation)
     # In place on a large output: XLA:CPU writes an elementwise result to a new buffer.
@@ -513,26 +513,11 @@ def _conv2d_in_place(x, kernel, bias, padding, rows):
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _conv2d_tap_gradient(x, kernel, strides, padding, dilation):
-    return _lax_conv2d(x, kernel, strides, padding, dilation)
-
-
-def _conv2d_tap_gradient_fwd(x, kernel, strides, padding, dilation):
-    return _lax_conv2d(x, kernel, strides, padding, dilation), (x, kernel)
-
-
-def _conv2d_tap_gradient_bwd(strides, padding, dilation, residuals, out_grad):
-    x, kernel = residuals
-    (x_grad,) = _input_gradients((x,), kernel, strides, padding, dilation, out_grad)
-    return x_grad, _tap_kernel_gradient((x,), out_grad, kernel.shape, strides, padding, dilation).astype(kernel.dtype)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
 def _conv2d_parts_tap_gradient(inputs, kernel, strides, padding, dilation):
-    """The conv of ``inputs`` concatenated, by parts (:func:`_conv2d_by_parts`), whose
-    kernel gradient is "taps": one for the whole kernel (:func:`_tap_kernel_gradient`), the
-    parts sharing their output gradient, which each part's own would cut into windows
-    again."""
+    """The conv of ``inputs`` concatenated, by parts (:func:`_conv2d_by_parts`; one input:
+    its conv), whose kernel gradient is "taps": one for the whole kernel
+    (:func:`_tap_kernel_gradient`), the parts sharing their output gradient, which each
+    part's own would cut into windows again."""
     return _sum_of_part_convs(inputs, kernel, _lax_conv2d, strides, padding, dilation)
 
 
@@ -679,9 +664,6 @@ def _kernel_gradient_by_patches(inputs, out_grad, kernel_shape, strides, padding
     if shift_out_grad:
         return total.reshape(kh, kw, out_channels, in_channels).transpose(0, 1, 3, 2)
     return total.reshape(out_channels, kh, kw, in_channels).transpose(1, 2, 3, 0)
-
-
-_conv2d_tap_gradient.defvjp(_conv2d_tap_gradient_fwd, _conv2d_tap_gradient_bwd)
 
 
 @contextlib.contextmanager
