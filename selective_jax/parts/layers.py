@@ -522,7 +522,7 @@ def _conv2d_parts_tap_gradient(inputs, kernel, strides, padding, dilation):
 
 
 def _conv2d_parts_tap_gradient_fwd(inputs, kernel, strides, padding, dilation):
-    return _conv2d_parts_tap_gradient(inputs, kernel, strides, padding, dilation), (inputs, kernel)
+    return _sum_of_part_convs(inputs, kernel, _lax_conv2d, strides, padding, dilation), (inputs, kernel)
 
 
 def _conv2d_parts_tap_gradient_bwd(strides, padding, dilation, residuals, out_grad):
