@@ -27,10 +27,26 @@ def _float64_conv(x, weight, strides, padding, dilation):
     return total
 
 
+BFLOAT16_INSTRUCTIONS = onednn.has_bfloat16_kernels()
+
+
+def _refused_without_bfloat16_instructions() -> bool:
+    """On a CPU without AVX512-BF16 or AMX-BF16, where jaxlib's oneDNN bfloat16 conv stops
+    the process with an illegal instruction (a Zen 3 VM), what a bfloat16 test can check is
+    that :func:`onednn.onednn_conv2d` refuses bfloat16 with an error saying why: checked,
+    and True. False on a CPU with them, where the test checks the conv itself."""
+    if BFLOAT16_INSTRUCTIONS:
+        return False
+    x, kernel = jnp.zeros((1, 4, 4, 2), jnp.bfloat16), jnp.zeros((3, 3, 2, 2), jnp.bfloat16)
+    with pytest.raises(ValueError, match="AVX512-BF16 or AMX-BF16"):
+        onednn.onednn_conv2d(x, kernel, (1, 1), ((1, 1), (1, 1)), (1, 1))
+    return True
+
+
 @pytest.fixture
 def bfloat16_kernels(monkeypatch):
-    """The layers take oneDNN's bfloat16 convs whatever the CPU's instructions (without
-    AVX512-BF16 or AMX oneDNN's slow kernels compute the same sums; these maps are tiny)."""
+    """The layers take oneDNN's bfloat16 convs whatever the CPU's instructions say of their
+    speed (the tests that take this fixture check the refusal on a CPU without them)."""
     monkeypatch.setattr(onednn, "has_bfloat16_kernels", lambda: True)
 
 
@@ -55,6 +71,8 @@ def test_onednn_conv_is_the_direct_conv_rounded_once(dtype, shape, kernel_size, 
     """Against the float64 conv of the same (rounded) inputs plus the bias: float32 within
     its rounding, bfloat16 within one bfloat16 rounding (accumulated in float32, bias
     included, rounded once)."""
+    if dtype == jnp.bfloat16 and _refused_without_bfloat16_instructions():
+        return
     rng = np.random.default_rng(3)
     in_channels, out_channels = shape[-1], 8
     x, weight, bias = (jnp.asarray(a, dtype) for a in (
@@ -84,6 +102,8 @@ def test_a_bfloat16_conv2d_is_onednns_forward_and_xlas_differentiated(bfloat16_k
     from the float64 conv than XLA's (which rounds the conv, then its sum with the bias).
     Differentiated, and inside ``cpu_conv_forms(False)``, it is XLA's: the same outputs
     and gradients as XLA's conv."""
+    if _refused_without_bfloat16_instructions():
+        return
     rng = np.random.default_rng(7)
     inputs = tuple(jnp.asarray(a, jnp.bfloat16) for a in (
         rng.standard_normal((2, 7, 9, 64)), rng.standard_normal((3, 3, 64, 24)) / 24, rng.standard_normal(24)))
@@ -122,6 +142,8 @@ def test_the_addend_joins_the_sum_before_it_is_rounded(addend_dtype, out_dtype):
     """A bfloat16 conv plus its bias and an addend, rounded once to ``out_dtype``: float32
     within its rounding of the float64 sum, bfloat16 within one bfloat16 rounding; and
     under vmap, the input and addend batched together, the same per item."""
+    if _refused_without_bfloat16_instructions():
+        return
     rng = np.random.default_rng(11)
     x, weight, bias = (jnp.asarray(a, jnp.bfloat16) for a in (
         rng.standard_normal((3, 6, 7, 16)), rng.standard_normal((3, 3, 16, 8)) / 12, rng.standard_normal(8)))
@@ -147,6 +169,8 @@ def test_a_bfloat16_conv_of_concatenated_maps_chains_onednn_convs_and_builds_no_
     one bfloat16 rounding of the float64 conv of the concatenation (bias included).
     Differentiated: XLA's convs of the parts, the gradients those of the concatenation's
     conv."""
+    if _refused_without_bfloat16_instructions():
+        return
     rng = np.random.default_rng(13)
     parts = tuple(jnp.asarray(rng.standard_normal((1, 6, 9, c)), jnp.bfloat16) for c in (16, 24, 8))
     weight = jnp.asarray(rng.standard_normal((3, 3, 48, 12)) / 20, jnp.bfloat16)

@@ -158,6 +158,9 @@ def onednn_conv2d(
     if len({x.dtype, kernel.dtype, x.dtype if bias is None else bias.dtype}) != 1:
         raise ValueError(f"onednn_conv2d takes an input, kernel and bias of one dtype, got {x.dtype}, {kernel.dtype}"
                          + ("" if bias is None else f", {bias.dtype}"))
+    if x.dtype == jnp.bfloat16 and not _CPU_HAS_BFLOAT16_INSTRUCTIONS():
+        raise ValueError("onednn_conv2d in bfloat16 needs a CPU with AVX512-BF16 or AMX-BF16 (without them jaxlib's "
+                         "oneDNN stops the process with an illegal instruction); use lax.conv_general_dilated")
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
     params = dict(strides=tuple(strides), padding=padding, dilation=tuple(dilation), with_bias=bias is not None,
                   out_dtype=jnp.dtype(x.dtype if out_dtype is None else out_dtype))
@@ -217,6 +220,11 @@ def has_bfloat16_kernels(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     except OSError:
         return False
     return "avx512_bf16" in words or "amx_bf16" in words
+
+
+# The CPU's own answer, which tests that make the layers choose oneDNN (by replacing
+# ``has_bfloat16_kernels``) cannot change.
+_CPU_HAS_BFLOAT16_INSTRUCTIONS = has_bfloat16_kernels
 
 
 @functools.cache
