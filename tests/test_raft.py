@@ -262,7 +262,8 @@ def test_conv_kernel_gradient_by_taps_is_the_convolutions_gradient(
     """The "taps" kernel gradient (CPU's training default), per tap or by patches (of the
     input, or of the output gradient where the conv narrows; all at once, or one row at a
     time), against a float64 numpy sum of the input window each tap meets times the output
-    gradient; the input gradient and the forward are XLA's own, so equal to the "xla" lowering's."""
+    gradient; the forward is XLA's own, so equal to the "xla" lowering's, and so is the input
+    gradient (by stride phases where the conv is strided: the same sums to float32 rounding)."""
     from selective_jax.parts import layers
 
     monkeypatch.setattr(layers, "PATCH_MAX_COLUMNS", 0 if form == "per_tap" else layers.PATCH_MAX_COLUMNS)
@@ -288,7 +289,15 @@ def test_conv_kernel_gradient_by_taps_is_the_convolutions_gradient(
     np.testing.assert_allclose(np.asarray(kernel_grad_taps), expected, atol=2e-6 * scale)
     np.testing.assert_allclose(np.asarray(kernel_grad_xla), expected, atol=2e-6 * scale)
     np.testing.assert_array_equal(np.asarray(y_taps), np.asarray(y_xla))
-    np.testing.assert_array_equal(np.asarray(x_grad_taps), np.asarray(x_grad_xla))
+    assert_input_gradient_matches(x_grad_taps, x_grad_xla, stride)
+
+
+def assert_input_gradient_matches(got, xla, stride):
+    """Equal to XLA's input gradient; by stride phases (a strided conv) to float32 rounding."""
+    if stride == (1, 1):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(xla))
+    else:
+        np.testing.assert_allclose(np.asarray(got), np.asarray(xla), atol=1e-6 * np.abs(np.asarray(xla)).max())
 
 
 @pytest.mark.parametrize("form", ["per_tap", "patches", "patches_by_rows"])
@@ -340,7 +349,36 @@ def test_conv_of_parts_kernel_gradient_by_taps_is_the_convolutions_gradient(
     np.testing.assert_allclose(np.asarray(kernel_grad_taps), expected, atol=2e-6 * np.abs(expected).max())
     np.testing.assert_array_equal(np.asarray(y_taps), np.asarray(y_xla))
     for got, want in zip(x_grads_taps, x_grads_xla):
-        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        assert_input_gradient_matches(got, want, stride)
+
+
+@pytest.mark.parametrize(
+    "kernel, stride, padding, size",
+    [
+        ((3, 3), (2, 2), ((1, 1), (1, 1)), (12, 14)),  # the encoders' downsampling convs
+        ((3, 3), (2, 2), ((1, 1), (1, 1)), (11, 13)),  # odd sizes: phases of unequal rows
+        ((7, 7), (2, 2), ((3, 3), (3, 3)), (12, 10)),  # a stem
+        ((3, 3), (2, 1), ((1, 0), (0, 1)), (9, 8)),
+        ((3, 3), (3, 3), ((0, 2), (1, 1)), (13, 13)),
+        ((2, 2), (4, 4), ((0, 0), (1, 0)), (9, 9)),  # a stride beyond the kernel: pixels no tap meets
+    ],
+)
+def test_strided_conv_input_gradient_by_stride_phases_is_the_convolutions(kernel, stride, padding, size):
+    """A strided conv's input gradient by stride phases (``layers._strided_input_gradient``,
+    the CPU training step's) against XLA's float64 one, the output gradient dilated by the
+    stride: the same sums."""
+    from selective_jax.parts import layers
+
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(6)
+        weight = jnp.asarray(rng.standard_normal((*kernel, 3, 5)))
+        x = jnp.zeros((2, *size, 3), jnp.float64)
+        convolve = lambda x: jax.lax.conv_general_dilated(x, weight, stride, padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))  # noqa: E731
+        out_grad = jnp.asarray(rng.standard_normal(jax.eval_shape(convolve, x).shape))
+        expected = jax.vjp(convolve, x)[1](out_grad)[0]
+        got = layers._strided_input_gradient(out_grad, weight, x.shape, stride, padding)
+        assert got.shape == expected.shape and got.dtype == expected.dtype
+        np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("stride, padding", [((1, 1), ((0, 0), (0, 0))), ((2, 2), ((0, 0), (0, 0))), ((2, 1), ((1, 0), (0, 2)))])

@@ -536,12 +536,59 @@ _conv2d_parts_tap_gradient.defvjp(_conv2d_parts_tap_gradient_fwd, _conv2d_parts_
 
 
 def _input_gradients(inputs, kernel, strides, padding, dilation, out_grad) -> list[jax.Array]:
-    """XLA's input gradient of each input's conv with its rows of ``kernel``."""
+    """The input gradient of each input's conv with its rows of ``kernel``: XLA's, or for
+    a strided conv of more than one tap its stride phases' (:func:`_strided_input_gradient`)."""
     grads = []
     for x, rows in zip(inputs, _kernel_rows(kernel, [x.shape[-1] for x in inputs])):
+        if strides != (1, 1) and dilation == (1, 1) and rows.shape[:2] != (1, 1):
+            grads.append(_strided_input_gradient(out_grad, rows, x.shape, strides, padding))
+            continue
         _, input_vjp = jax.vjp(lambda x, rows=rows: _lax_conv2d(x, rows, strides, padding, dilation), x)
         grads.append(input_vjp(out_grad)[0])
     return grads
+
+
+def _phase_taps(phase: int, stride: int, size: int, pad_lo: int) -> tuple[list[int], int]:
+    """Along one axis of a conv of ``stride`` and kernel ``size``, the input pixels
+    ``stride * m + phase`` meet the taps ``t0 + stride * u`` at the outputs ``m + shift - u``:
+    those taps, last first, and ``shift``."""
+    first = (phase + pad_lo) % stride
+    return list(range(first, size, stride))[::-1], (phase + pad_lo - first) // stride
+
+
+def _strided_input_gradient(out_grad, kernel, in_shape, strides, padding):
+    """The input gradient of a strided undilated conv (NHWC, HWIO ``kernel``) by stride
+    phases: the input pixels of one phase (``strides * m + phase``) each meet the output
+    gradient through the same few taps, so their gradient is a stride-1 conv of the output
+    gradient with those taps (a 3x3 stride-2 kernel: 2x2, 2x1, 1x2 and 1x1 ones), and the
+    phases interleaved are the whole gradient: the same products summed per input pixel.
+    XLA:CPU's is a convolution of the output gradient dilated by the stride, on one core:
+    a 3x3 stride-2 64 -> 96 conv at 320x736, 248-312 against 147-166 ms; 96 -> 128 at
+    160x368, 65-90 against 44-65 ms."""
+    batch, in_h, in_w, in_channels = in_shape
+    per_axis = tuple(zip(strides, kernel.shape[:2], padding, (in_h, in_w), out_grad.shape[1:3]))
+    rows = [-(-size // stride) for stride, _, _, size, _ in per_axis]  # per phase, the last one padded
+    phases = []
+    for phase_h in range(strides[0]):
+        row = []
+        for phase_w in range(strides[1]):
+            taps, pads, counts = [], [], []
+            for phase, (stride, size, (pad_lo, _), in_size, out_size) in zip((phase_h, phase_w), per_axis):
+                axis_taps, shift = _phase_taps(phase, stride, size, pad_lo)
+                count = -(-(in_size - phase) // stride)
+                low = len(axis_taps) - 1 - shift
+                taps.append(axis_taps)
+                pads.append((low, count + len(axis_taps) - 1 - out_size - low))
+                counts.append(count)
+            if taps[0] and taps[1]:
+                sub_kernel = kernel[np.array(taps[0])][:, np.array(taps[1])].transpose(0, 1, 3, 2)
+                gradient = _lax_conv2d(_pad_spatial(out_grad, pads), sub_kernel, (1, 1), ((0, 0), (0, 0)), (1, 1))
+            else:  # a stride beyond the kernel: pixels no tap meets
+                gradient = jnp.zeros((batch, *counts, in_channels), out_grad.dtype)
+            row.append(jnp.pad(gradient, ((0, 0), (0, rows[0] - counts[0]), (0, rows[1] - counts[1]), (0, 0))))
+        phases.append(jnp.stack(row, axis=3))
+    interleaved = jnp.stack(phases, axis=2).reshape(batch, rows[0] * strides[0], rows[1] * strides[1], in_channels)
+    return interleaved[:, :in_h, :in_w]
 
 
 def _shifts_out_grad(strides, in_channels: int, out_channels: int) -> bool:
