@@ -5,6 +5,8 @@
         --config.data.roots.sceneflow=/data/SceneFlow
 
 The workdir is the unit of a run: starting again on it resumes from its newest checkpoint.
+On the CPU it runs itself on jemalloc where that is installed (``apt-get install libjemalloc2``;
+``SELECTIVE_JAX_ALLOCATOR=system`` opts out): ``selective_jax/training/host_memory.py``.
 Multi-host (README, "Multi-host training"): the same command on every host with
 ``--distributed``, and on plain hosts ``--coordinator HOST:PORT --num_processes N --process_id I``.
 """
@@ -19,7 +21,7 @@ from ml_collections import config_flags
 
 from selective_jax.errors import UserError
 from selective_jax.inference import prefer_memory_scheduler
-from selective_jax.training import distributed
+from selective_jax.training import distributed, host_memory
 from selective_jax.training import trainer as training
 
 # Bad flags are one ``error:`` line and exit status 2 (absl exits 1 with a usage hint, and
@@ -91,6 +93,9 @@ def main(argv) -> int:
                 logging.set_verbosity(logging.ERROR)  # only process 0 logs; every one reports errors
         elif any(value is not None for value in cluster):
             raise UserError("--coordinator, --num_processes and --process_id need --distributed")
+        note = host_memory.allocator_note()
+        if note and jax.process_index() == 0:
+            print(note, flush=True)
         training.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
     except UserError as error:
         print(f"error: {error}", file=sys.stderr)
@@ -119,4 +124,9 @@ def parse_flags(argv: list[str]) -> list[str]:
 
 
 if __name__ == "__main__":
+    try:  # before JAX starts its backend: the process may start again on jemalloc
+        host_memory.run_training_on_jemalloc()
+    except UserError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
     app.run(main, flags_parser=parse_flags)

@@ -105,7 +105,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("needs Linux's /proc/self/task (the CPU-time sampler)")
 
     from selective_jax.inference import prefer_memory_scheduler
+    from selective_jax.training.host_memory import run_training_on_jemalloc
 
+    run_training_on_jemalloc()  # as train.py does: on the CPU, this process again on jemalloc where installed
     prefer_memory_scheduler()  # as train.py does, before JAX starts its backend
     import jax
     import numpy as np

@@ -25,6 +25,8 @@ import sys
 CHILD = r"""
 import json, resource, sys, time
 from selective_jax.inference import prefer_memory_scheduler
+from selective_jax.training.host_memory import run_training_on_jemalloc
+run_training_on_jemalloc()  # as train.py does: on the CPU, this process again on jemalloc where installed
 prefer_memory_scheduler()  # as train.py does, before JAX starts its backend
 import jax, jax.numpy as jnp, numpy as np
 from selective_jax.training import trainer as trainer_lib

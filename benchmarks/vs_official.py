@@ -24,8 +24,9 @@ Rows, each for Selective-RAFT and Selective-IGEV, random weights and random imag
   of a training run. The official step keeps taking fresh pages from the kernel until
   glibc's heap has settled (Selective-RAFT: 5.6 million page faults in its first step, 1.9
   million and 14 s of system time in its second, none from its fifth; its second step took
-  78.8 s, its third 64.1 s); the port's step takes the same number in every step (XLA:CPU
-  allocates each run's temporaries afresh);
+  78.8 s, its third 64.1 s). On glibc the port's step takes the same number in every step
+  (XLA:CPU allocates each run's temporaries afresh), so its process, as ``train.py``, runs
+  on jemalloc keeping freed pages where that is installed (``training/host_memory.py``);
 * ``compile``: the port's compile time of the ``forward`` row's program (rolled iterations)
   at --iters against 4 iterations, in its first two columns (no official figure: PyTorch
   runs eagerly); the ratio is the goal's, at most 1.2x. One process compiles both, once
@@ -188,6 +189,10 @@ def run_official(name: str, row: str, checkout: Path, height: int, width: int, i
 def run_port(name: str, row: str, height: int, width: int, iters: int, repeats: int, corr: str | None = None) -> dict:
     from selective_jax.inference import prefer_memory_scheduler
 
+    if row == "train":
+        from selective_jax.training.host_memory import run_training_on_jemalloc
+
+        run_training_on_jemalloc()  # as train.py does: this process again on jemalloc where installed
     prefer_memory_scheduler()  # as the command-line tools do, before JAX starts its backend
     import jax
     import numpy as np

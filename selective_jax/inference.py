@@ -176,11 +176,16 @@ def _load_workdir(path: Path, model: str | None, run_config: Any) -> tuple[Model
 
 
 def release_freed_host_memory() -> None:
-    """Return the C heap's free memory to the operating system (glibc's ``malloc_trim``;
-    nothing elsewhere). XLA:CPU's compiler frees memory it keeps in the heap (0.2-0.3 GiB
-    for a full-resolution forward, 2.4 GiB for Selective-IGEV's unrolled training step),
-    beside which the program's buffers are allocated anew: trimmed after compiling, the
-    run's peak resident memory is that much lower."""
+    """Return the C heap's free memory to the operating system (jemalloc's arenas purged
+    where the process runs on it, :mod:`selective_jax.training.host_memory`; else glibc's
+    ``malloc_trim``; nothing elsewhere). XLA:CPU's compiler frees memory it keeps in the
+    heap (0.2-0.3 GiB for a full-resolution forward, 2.4 GiB for Selective-IGEV's unrolled
+    training step), beside which the program's buffers are allocated anew: trimmed after
+    compiling, the run's peak resident memory is that much lower."""
+    process = ctypes.CDLL(None)
+    if hasattr(process, "mallctl"):  # 4096: MALLCTL_ARENAS_ALL, every arena
+        process.mallctl(b"arena.4096.purge", None, None, None, ctypes.c_size_t(0))
+        return
     try:
         trim = ctypes.CDLL("libc.so.6").malloc_trim
     except (OSError, AttributeError):

@@ -20,7 +20,7 @@ import orbax.checkpoint as ocp
 import pytest
 
 from selective_jax.errors import ConfigError
-from selective_jax.training import distributed
+from selective_jax.training import distributed, host_memory
 
 ROOT = Path(__file__).parents[1]
 STEPS = 6
@@ -155,6 +155,8 @@ def test_two_processes_train_as_one_with_two_devices_and_resume_after_a_kill(tmp
     # Only process 0 prints, logs and shows progress.
     ones_err = processes.output("restarted.1")[1]
     assert "validation" not in ones_out and "%|" not in ones_err, ones_err[-3000:]
+    assert ("host memory: jemalloc" in two_out) is (host_memory.jemalloc_library() is not None), two_out
+    assert "host memory" not in ones_out
     assert not re.search(r"^[IW]\d{4} ", ones_err, re.MULTILINE), ones_err[-3000:]
     # One checkpoint per step, written together: each process saved its own data iterator.
     data = two / "checkpoints" / str(STEPS) / "data"
