@@ -36,6 +36,7 @@ from selective_jax.errors import CheckpointError, ConfigError, UserError
 from selective_jax.models.config import compute_dtype
 from selective_jax.models.registry import ModelSpec, get_model_spec
 from selective_jax.parts import layers, refinement
+from selective_jax.training import host_memory
 
 PAD_MULTIPLE = 32  # the official evaluation and demo pad to multiples of 32
 
@@ -182,9 +183,8 @@ def release_freed_host_memory() -> None:
     heap (0.2-0.3 GiB for a full-resolution forward, 2.4 GiB for Selective-IGEV's unrolled
     training step), beside which the program's buffers are allocated anew: trimmed after
     compiling, the run's peak resident memory is that much lower."""
-    process = ctypes.CDLL(None)
-    if hasattr(process, "mallctl"):  # 4096: MALLCTL_ARENAS_ALL, every arena
-        process.mallctl(b"arena.4096.purge", None, None, None, ctypes.c_size_t(0))
+    if host_memory.running_on_jemalloc():  # 4096: MALLCTL_ARENAS_ALL, every arena
+        ctypes.CDLL(None).mallctl(b"arena.4096.purge", None, None, None, ctypes.c_size_t(0))
         return
     try:
         trim = ctypes.CDLL("libc.so.6").malloc_trim

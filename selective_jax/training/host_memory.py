@@ -84,12 +84,13 @@ def run_training_on_jemalloc() -> None:
     (``os.execve``: the same interpreter, options and arguments); where it already runs on
     jemalloc and the CPU, dispatch synchronously. Call it first thing in a program's
     ``__main__``, before JAX starts its backend."""
-    environ = jemalloc_environment(os.environ, jemalloc_library(), accelerator_expected(os.environ))
-    if environ is not None and not running_on_jemalloc():
+    accelerator, on_jemalloc = accelerator_expected(os.environ), running_on_jemalloc()
+    environ = jemalloc_environment(os.environ, jemalloc_library(), accelerator)
+    if environ is not None and not on_jemalloc:
         sys.stdout.flush()
         sys.stderr.flush()
         os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], environ)
-    if running_on_jemalloc() and not accelerator_expected(os.environ):
+    if on_jemalloc and not accelerator:
         import jax
 
         jax.config.update("jax_cpu_enable_async_dispatch", False)
