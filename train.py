@@ -80,6 +80,7 @@ def main(argv) -> int:
     # With the per-tap kernel gradients (layers.conv2d) XLA:CPU's concurrency-optimised
     # schedule plans a Selective-RAFT step at 2.8x the memory (14.3 vs 5.1 GiB at 320x736).
     prefer_memory_scheduler()
+    distributed.allow_slow_cpu_collectives()
     quiet = not flags.FLAGS["verbosity"].present
     if quiet:
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO

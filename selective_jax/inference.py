@@ -25,7 +25,7 @@ import os
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, MutableMapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -59,9 +59,16 @@ def prefer_memory_scheduler() -> None:
     XLA reads ``XLA_FLAGS`` once, when JAX starts its backend, and ignores this option
     per compilation (jax 0.10.2), so the command-line tools call this first; the flag
     means nothing to other backends. ``benchmarks/forward_memory.py`` prints the plans."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} {MEMORY_SCHEDULER_FLAG}".strip()
+    default_xla_flag(MEMORY_SCHEDULER_FLAG)
+
+
+def default_xla_flag(flag: str, environ: MutableMapping[str, str] = os.environ) -> None:
+    """Add ``--name=value`` to ``XLA_FLAGS`` unless they already set ``name``: the user's
+    choice stands. Takes effect only before JAX starts its backend."""
+    name = flag.lstrip("-").split("=")[0]
+    flags = environ.get("XLA_FLAGS", "")
+    if name not in flags:
+        environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
 
 
 # ---------------------------------------------------------------------------- padding

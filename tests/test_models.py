@@ -229,15 +229,25 @@ def test_the_training_step_unrolls_on_cpu_and_hoists_the_context_convs_unless_th
     assert spec.config().hoist_context_convs is None and step_model.config.hoist_context_convs is True
 
 
-def test_the_tools_ask_for_the_memory_scheduler_unless_xla_flags_choose(monkeypatch):
+def test_the_tools_set_their_xla_flags_unless_xla_flags_choose(monkeypatch):
+    """Every tool's memory scheduler, and train.py's 10 minutes' wait at a CPU collective."""
     from selective_jax.inference import MEMORY_SCHEDULER_FLAG, prefer_memory_scheduler
+    from selective_jax.training.distributed import CPU_COLLECTIVE_TIMEOUT_FLAG, allow_slow_cpu_collectives
 
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_thunk_runtime=true")
     prefer_memory_scheduler()
-    assert os.environ["XLA_FLAGS"] == f"--xla_cpu_use_thunk_runtime=true {MEMORY_SCHEDULER_FLAG}"
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=true")
+    allow_slow_cpu_collectives()
+    assert os.environ["XLA_FLAGS"].split() == [
+        "--xla_cpu_use_thunk_runtime=true", MEMORY_SCHEDULER_FLAG, CPU_COLLECTIVE_TIMEOUT_FLAG
+    ]
+    chosen = "--xla_cpu_enable_concurrency_optimized_scheduler=true --xla_cpu_collective_call_terminate_timeout_seconds=5"
+    monkeypatch.setenv("XLA_FLAGS", chosen)
     prefer_memory_scheduler()
-    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_concurrency_optimized_scheduler=true"
+    allow_slow_cpu_collectives()
+    assert os.environ["XLA_FLAGS"] == chosen
+    environ: dict = {}
+    allow_slow_cpu_collectives(environ)
+    assert environ == {"XLA_FLAGS": CPU_COLLECTIVE_TIMEOUT_FLAG}
 
 
 # ------------------------------------------------------------------ baselines' options

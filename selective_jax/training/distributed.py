@@ -10,15 +10,29 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import Mapping, NoReturn
+from typing import Mapping, MutableMapping, NoReturn
 
 import jax
 
 from selective_jax.errors import ConfigError
+from selective_jax.inference import default_xla_flag
 
 # What each flag falls back to; JAX itself reads only JAX_COORDINATOR_ADDRESS.
 ENVIRONMENT = {"coordinator": "JAX_COORDINATOR_ADDRESS", "num_processes": "JAX_NUM_PROCESSES",
                "process_id": "JAX_PROCESS_ID"}
+
+CPU_COLLECTIVE_TIMEOUT_FLAG = "--xla_cpu_collective_call_terminate_timeout_seconds=600"
+
+
+def allow_slow_cpu_collectives(environ: MutableMapping[str, str] = os.environ) -> None:
+    """Let a CPU device wait up to 10 minutes at a collective for the other devices of its
+    process (``--xla_force_host_platform_device_count``) instead of XLA's 40 s, after which
+    XLA aborts the process. The devices share one pool of threads (as many as the cores),
+    each device's thread held at a collective until every device has reached it: on a busy
+    host the device it waits for can have that long without a core. A choice in
+    ``XLA_FLAGS`` stands; other backends ignore the flag. Call it before JAX starts its
+    backend."""
+    default_xla_flag(CPU_COLLECTIVE_TIMEOUT_FLAG, environ)
 
 
 def cluster_options(
