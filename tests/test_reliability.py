@@ -150,6 +150,31 @@ def trained_workdir(tmp_path_factory) -> Path:
     return workdir
 
 
+def tensorboard_scalars(workdir: Path) -> dict[str, dict[int, float]]:
+    """Every scalar of a run's TensorBoard events (TFRecord files: length, its CRC, the
+    record, its CRC)."""
+    from tensorboardX.proto import event_pb2
+
+    scalars: dict[str, dict[int, float]] = {}
+    for path in sorted((workdir / "tensorboard").glob("events.out.tfevents.*")):
+        data, offset = path.read_bytes(), 0
+        while offset < len(data):
+            length = int.from_bytes(data[offset:offset + 8], "little")
+            event = event_pb2.Event.FromString(data[offset + 12:offset + 12 + length])
+            offset += 12 + length + 4
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, {})[event.step] = value.simple_value
+    return scalars
+
+
+def test_tensorboard_gets_finite_scalars_and_a_rate_from_the_second_log_step(trained_workdir):
+    scalars = tensorboard_scalars(trained_workdir)
+    assert set(scalars["train/loss"]) == {1, 2} and set(scalars["validation/epe"]) == {2}, scalars
+    assert set(scalars["train/steps_per_second"]) == {2}  # the first interval holds the compile
+    assert scalars["train/steps_per_second"][2] > 0
+    assert all(np.isfinite(value) for series in scalars.values() for value in series.values()), scalars
+
+
 def copy_run(workdir: Path, tmp_path: Path) -> Path:
     return Path(shutil.copytree(workdir, tmp_path / "run"))
 

@@ -283,9 +283,10 @@ class Throughput:
         self.time = time.perf_counter()
         self.step = None
 
-    def rate(self, step: int) -> float:
+    def rate(self, step: int) -> float | None:
+        """None at the first log step: its interval holds the compile."""
         now = time.perf_counter()
-        rate = float("nan") if self.step is None else (step - self.step) / (now - self.time)
+        rate = None if self.step is None else (step - self.step) / (now - self.time)
         self.time, self.step = now, step
         return rate
 
@@ -469,7 +470,9 @@ def train_and_evaluate(config, workdir: str | Path, until_step: int | None = Non
             _stop_if_non_finite(state, manager, workdir)
             means = mean_metrics(history)
             history = []
-            means["steps_per_second"] = speed.rate(done)
+            rate = speed.rate(done)
+            if rate is not None:  # a NaN in TensorBoard would read as a diverged run
+                means["steps_per_second"] = rate
             progress.set_postfix(loss=f"{means['loss']:.3f}", epe=f"{means['epe']:.3f}")
             if writer:
                 for key, value in means.items():
