@@ -49,7 +49,7 @@ MEMORY_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 HOISTED_CONTEXT_MAX_BYTES = 512 * 2**20
 
 
-def prefer_memory_scheduler() -> None:
+def prefer_memory_scheduler(environ: MutableMapping[str, str] = os.environ) -> None:
     """Ask XLA:CPU for its memory-minimising scheduler instead of the default
     concurrency-optimised one, unless ``XLA_FLAGS`` already chooses. XLA's plan of a
     full-resolution Middlebury forward (1984x2880, 4 iterations) drops from 9.97 to 4.32
@@ -59,7 +59,7 @@ def prefer_memory_scheduler() -> None:
     XLA reads ``XLA_FLAGS`` once, when JAX starts its backend, and ignores this option
     per compilation (jax 0.10.2), so the command-line tools call this first; the flag
     means nothing to other backends. ``benchmarks/forward_memory.py`` prints the plans."""
-    default_xla_flag(MEMORY_SCHEDULER_FLAG)
+    default_xla_flag(MEMORY_SCHEDULER_FLAG, environ)
 
 
 def default_xla_flag(flag: str, environ: MutableMapping[str, str] = os.environ) -> None:

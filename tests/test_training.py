@@ -17,7 +17,7 @@ from configs import smoke
 from selective_jax import parity
 from selective_jax.convert import convert_state_dict
 from selective_jax.errors import ConfigError
-from selective_jax.inference import MEMORY_SCHEDULER_FLAG, default_xla_flag
+from selective_jax.inference import prefer_memory_scheduler
 from selective_jax.models.registry import get_model_spec
 from selective_jax.parts import layers
 from selective_jax.training import distributed
@@ -211,11 +211,11 @@ def _run(script: str, extra_xla_flags: str = "") -> str:
     (``tests/conftest.py``): compiling without LLVM's optimisations, so the runs a test
     compares all compile alike, and the persistent compilation cache, so the runs below
     compile the same programs once. XLA's settings are train.py's: its memory-minimising
-    schedule, under which two devices' collectives are not started ahead of each other's
-    (under XLA's default one, in CI, device 0 of two held both threads of the pool at
-    two all-reduces while device 1 waited for a thread), and the wait at a collective."""
+    schedule (under XLA's default one, in CI, device 0 of two held both threads of the
+    pool at two all-reduces while device 1 waited for a thread) and the wait at a
+    collective."""
     env = dict(os.environ, XLA_FLAGS=extra_xla_flags)
-    default_xla_flag(MEMORY_SCHEDULER_FLAG, env)
+    prefer_memory_scheduler(env)
     distributed.allow_slow_cpu_collectives(env)
     result = subprocess.run(
         [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
