@@ -290,15 +290,18 @@ def test_kernel_gradient_auto_is_taps_on_cpu_where_preferred():
 
 def _convolutions_by_kernel_gradient(jaxpr, counts=None) -> dict[str, int]:
     """In a jaxpr: per-tap ``custom_vjp`` convolutions ("taps", as a forward pass holds
-    them: a ``custom_vjp`` of one convolution), other convolutions ("xla"), and of those
-    XLA's kernel gradients ("xla_kernel_gradients": the input convolved with its batch and
-    channel axes swapped). Other ``custom_vjp`` calls (a Winograd forward) are searched."""
-    counts = {"taps": 0, "xla": 0, "xla_kernel_gradients": 0} if counts is None else counts
+    them: a ``custom_vjp`` of one convolution, XLA's or oneDNN's), other convolutions
+    ("xla"), and of those XLA's kernel gradients ("xla_kernel_gradients": the input
+    convolved with its batch and channel axes swapped); oneDNN's convolutions outside
+    those ("onednn"). Other ``custom_vjp`` calls (a Winograd forward) are searched."""
+    counts = {"taps": 0, "xla": 0, "xla_kernel_gradients": 0, "onednn": 0} if counts is None else counts
     for eqn in jaxpr.eqns:
         primal = eqn.params.get("call_jaxpr")
-        if eqn.primitive.name.startswith("custom_vjp") and [e.primitive.name for e in primal.jaxpr.eqns] == ["conv_general_dilated"]:
+        if eqn.primitive.name.startswith("custom_vjp") and [e.primitive.name for e in primal.jaxpr.eqns] in (
+                ["conv_general_dilated"], ["onednn_conv2d"]):
             counts["taps"] += 1
             continue
+        counts["onednn"] += eqn.primitive.name == "onednn_conv2d"
         if eqn.primitive.name == "conv_general_dilated":
             counts["xla"] += 1
             counts["xla_kernel_gradients"] += eqn.params["dimension_numbers"].lhs_spec[0] != 0

@@ -226,3 +226,39 @@ def test_a_jaxlib_that_reads_the_call_otherwise_keeps_xlas_convolutions(monkeypa
     monkeypatch.setattr(onednn, "CHILD_PROBE", f"from selective_jax.parts import onednn; {edit}; print(onednn._probe())")
     assert not onednn.available()
     assert not layers.onednn_applies(jnp.zeros((1, 4, 4, 8), jnp.bfloat16), jnp.zeros((3, 3, 8, 8), jnp.bfloat16))
+
+
+# Three parts: three forward convs, three input gradients. Stride 2: the forward and the
+# input gradient's 2x2, 2x1 and 1x2 phases (the 1x1 phase is a matrix product).
+@pytest.mark.parametrize("channels, strides, onednn_convs", [((16, 24, 8), (1, 1), 6), ((24,), (2, 2), 4)])
+def test_a_training_steps_float32_conv_is_onednns_forward_and_input_gradients(channels, strides, onednn_convs):
+    """Inside ``onednn_step_convolutions`` (a one-device CPU training step) a float32 conv
+    whose kernel gradient is "taps" is oneDNN's forward, each part adding the sum before it,
+    and oneDNN's input gradients (a stride-1 conv of the output gradient with the kernel
+    turned round; a strided one's stride phases), its kernel gradient matrix products: no
+    XLA convolution. Its output and gradients are XLA's within float32 rounding, and the
+    output within it of the float64 conv."""
+    rng = np.random.default_rng(17)
+    parts = tuple(jnp.asarray(rng.standard_normal((2, 8, 10, c)), jnp.float32) for c in channels)
+    weight = jnp.asarray(rng.standard_normal((3, 3, sum(channels), 12)) / 20, jnp.float32)
+    same = ((1, 1), (1, 1))
+    expected = _float64_conv(np.concatenate([np.asarray(p, np.float64) for p in parts], axis=-1),
+                             np.asarray(weight, np.float64), strides, same, (1, 1))
+    out_grad = jnp.asarray(rng.standard_normal(expected.shape), jnp.float32)
+
+    def gradients(onednn_convs):
+        def vjp(parts, w):  # the settings hold where the backward pass is traced too
+            with layers.prefer_tap_kernel_gradients(min_macs=0), layers.onednn_step_convolutions(onednn_convs):
+                y, pullback = jax.vjp(lambda p, w: layers.conv2d_of_concatenated(p, w, strides, same), parts, w)
+                return y, *pullback(out_grad)
+
+        return jax.jit(vjp).lower(parts, weight).as_text(), jax.jit(vjp)(parts, weight)
+
+    text, (y, part_grads, kernel_grad) = gradients(True)
+    xla_text, (xla_y, xla_part_grads, xla_kernel_grad) = gradients(False)
+    assert text.count("__onednn$convolution") == onednn_convs
+    assert "stablehlo.convolution" not in text and "__onednn$convolution" not in xla_text
+    scale = np.abs(expected).max()
+    assert np.all(np.abs(np.asarray(y, np.float64) - expected) <= 1e-6 * np.abs(expected) + 1e-6 * scale)
+    for got, want in zip((y, *part_grads, kernel_grad), (xla_y, *xla_part_grads, xla_kernel_grad)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(np.asarray(want)).max())

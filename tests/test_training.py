@@ -150,7 +150,10 @@ def test_remat_unrolling_and_hoisting_change_memory_and_time_not_the_gradient():
 def test_the_training_step_takes_per_tap_kernel_gradients_on_cpu(monkeypatch):
     """A step is compiled once and run many times: on CPU a convolution's kernel gradient
     in it is the per-tap one (``layers.prefer_tap_kernel_gradients``) from
-    ``layers.STEP_TAPS_MIN_MACS`` multiply-adds; the tiny model's are all below it."""
+    ``layers.STEP_TAPS_MIN_MACS`` multiply-adds; the tiny model's are all below it. On one
+    CPU device those convolutions' forward and input gradients are oneDNN's
+    (``layers.onednn_step_convolutions``), all but the 1x1 ones (matrix products) and the
+    strided ones' 1x1 stride phases; elsewhere XLA's."""
     def convolutions():
         trainer, state = _tiny_trainer()  # a new jitted step: a traced one is cached
         jaxpr = jax.make_jaxpr(trainer.step)(state, trainer.global_batch(_synthetic_batch(0)))
@@ -160,8 +163,9 @@ def test_the_training_step_takes_per_tap_kernel_gradients_on_cpu(monkeypatch):
     assert tiny["taps"] == 0 and tiny["xla_kernel_gradients"] > 0, tiny
     monkeypatch.setattr(layers, "STEP_TAPS_MIN_MACS", 0)
     every = convolutions()
-    assert every["xla"] > 0  # forward and input gradients are XLA's
-    assert (every["xla_kernel_gradients"] == 0) is (jax.default_backend() == "cpu"), every
+    on_cpu = jax.default_backend() == "cpu"
+    assert (every["xla_kernel_gradients"] == 0) is on_cpu, every
+    assert (every["onednn"] > 0) is on_cpu and (every["xla"] > 0) is not on_cpu, every
 
 
 def _convolutions_in_loops(jaxpr) -> int:

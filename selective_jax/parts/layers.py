@@ -40,6 +40,7 @@ _TAPS_MIN_MACS = contextvars.ContextVar("prefer_tap_kernel_gradients", default=N
 WINOGRAD_MIN_CHANNELS = (128, 64)  # (in, out) from which a CPU 3x3 conv is a Winograd one
 CPU_CONV_FORM_MAX_INPUT_BYTES = 64 * 2**20  # the largest input a Winograd conv takes (its transformed one is 4x)
 _CPU_CONV_FORMS = contextvars.ContextVar("cpu_conv_forms", default=None)
+_ONEDNN_STEP_CONVS = contextvars.ContextVar("onednn_step_convolutions", default=False)
 LOOP_INVARIANTS = "loop_invariants"  # the collection of the convs of loop-invariant inputs (Conv2d)
 # XLA:CPU compiles convolutions to Eigen's kernels instead of its default YNNPACK fusions.
 _EIGEN_CONVOLUTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
@@ -517,12 +518,14 @@ def _conv2d_parts_tap_gradient(inputs, kernel, strides, padding, dilation):
     """The conv of ``inputs`` concatenated, by parts (:func:`_conv2d_by_parts`; one input:
     its conv), whose kernel gradient is "taps": one for the whole kernel
     (:func:`_tap_kernel_gradient`), the parts sharing their output gradient, which each
-    part's own would cut into windows again."""
-    return _sum_of_part_convs(inputs, kernel, _lax_conv2d, strides, padding, dilation)
+    part's own would cut into windows again. Inside :func:`onednn_step_convolutions` the
+    forward and the input gradients are oneDNN's convolutions where they apply
+    (:func:`_step_conv_by_parts`)."""
+    return _step_conv_by_parts(inputs, kernel, strides, padding, dilation)
 
 
 def _conv2d_parts_tap_gradient_fwd(inputs, kernel, strides, padding, dilation):
-    return _sum_of_part_convs(inputs, kernel, _lax_conv2d, strides, padding, dilation), (inputs, kernel)
+    return _step_conv_by_parts(inputs, kernel, strides, padding, dilation), (inputs, kernel)
 
 
 def _conv2d_parts_tap_gradient_bwd(strides, padding, dilation, residuals, out_grad):
@@ -542,6 +545,14 @@ def _input_gradients(inputs, kernel, strides, padding, dilation, out_grad) -> li
     for x, rows in zip(inputs, _kernel_rows(kernel, [x.shape[-1] for x in inputs])):
         if strides != (1, 1) and dilation == (1, 1) and rows.shape[:2] != (1, 1):
             grads.append(_strided_input_gradient(out_grad, rows, x.shape, strides, padding))
+            continue
+        flipped_padding = tuple((k - 1 - lo, k - 1 - hi) for k, (lo, hi) in zip(rows.shape[:2], padding))
+        if (strides == (1, 1) and dilation == (1, 1) and rows.shape[:2] != (1, 1)
+                and min(min(pad) for pad in flipped_padding) >= 0 and _onednn_float32_applies(out_grad, rows)):
+            # A stride-1 conv's input gradient is the conv of the output gradient with the
+            # kernel turned round (taps flipped, in and out swapped), padded by k - 1 - p.
+            flipped = rows[::-1, ::-1].transpose(0, 1, 3, 2)
+            grads.append(onednn.onednn_conv2d(out_grad, flipped, (1, 1), flipped_padding, (1, 1)))
             continue
         _, input_vjp = jax.vjp(lambda x, rows=rows: _lax_conv2d(x, rows, strides, padding, dilation), x)
         grads.append(input_vjp(out_grad)[0])
@@ -582,7 +593,7 @@ def _strided_input_gradient(out_grad, kernel, in_shape, strides, padding):
                 counts.append(count)
             if taps[0] and taps[1]:
                 sub_kernel = kernel[np.array(taps[0])][:, np.array(taps[1])].transpose(0, 1, 3, 2)
-                gradient = _lax_conv2d(_pad_spatial(out_grad, pads), sub_kernel, (1, 1), ((0, 0), (0, 0)), (1, 1))
+                gradient = _step_conv(_pad_spatial(out_grad, pads), sub_kernel, (1, 1), ((0, 0), (0, 0)), (1, 1))
             else:  # a stride beyond the kernel: pixels no tap meets
                 gradient = jnp.zeros((batch, *counts, in_channels), out_grad.dtype)
             row.append(jnp.pad(gradient, ((0, 0), (0, rows[0] - counts[0]), (0, rows[1] - counts[1]), (0, 0))))
@@ -743,6 +754,57 @@ def onednn_applies(x: jax.Array, kernel: jax.Array) -> bool:
         and x.dtype == jnp.bfloat16 and kernel.dtype == jnp.bfloat16
         and onednn.has_bfloat16_kernels() and onednn.available()
     )
+
+
+@contextlib.contextmanager
+def onednn_step_convolutions(enabled: bool = True) -> Iterator[None]:
+    """Whether the float32 convolutions traced inside whose kernel gradient is "taps"
+    (:func:`resolve_kernel_gradient`: a one-device CPU training step's) compute their
+    forward and input gradients as oneDNN's convolutions where they apply
+    (:func:`_onednn_float32_applies`). On a 2-core Zen 5 VM, one conv at 80x184, medians of
+    nine: forward 3x3 128 -> 127 19.8 -> 13.2 ms, the input gradient of a recurrent gate's
+    (384 -> 128) 46.7 -> 37.8 ms; Selective-IGEV's 22-iteration step at 320x736 22.8 -> 21.3 s
+    (both compiled in one process, alternated, three rounds: 0.93-0.94x, the same loss). XLA's
+    and oneDNN's float32 kernels round alike (~1e-6 of the output's scale apart). Off in a
+    step sharded over several devices, whose partitioner does not know the custom call. A
+    program with it cannot enter jax's persistent compilation cache (``onednn``). A
+    trace-time setting: enter it inside the jitted function."""
+    token = _ONEDNN_STEP_CONVS.set(enabled)
+    try:
+        yield
+    finally:
+        _ONEDNN_STEP_CONVS.reset(token)
+
+
+def _onednn_float32_applies(x: jax.Array, kernel: jax.Array) -> bool:
+    """Inside :func:`onednn_step_convolutions`, on CPU where this jaxlib runs oneDNN's
+    convolution (:func:`onednn.available`), float32 input and kernel of concrete sizes, not
+    inside ``cpu_conv_forms(False)``."""
+    return (
+        _ONEDNN_STEP_CONVS.get() and _CPU_CONV_FORMS.get() is not False and jax.default_backend() == "cpu"
+        and has_concrete_sizes(x) and x.dtype == jnp.float32 and kernel.dtype == jnp.float32 and onednn.available()
+    )
+
+
+def _step_conv(x, kernel, strides, padding, dilation):
+    """One conv of the training step's "taps" convs: oneDNN's where it applies
+    (:func:`_onednn_float32_applies`; not a 1x1 kernel, a matrix product already), else
+    :func:`_lax_conv2d`."""
+    if kernel.shape[:2] != (1, 1) and _onednn_float32_applies(x, kernel):
+        return onednn.onednn_conv2d(x, kernel, strides, padding, dilation)
+    return _lax_conv2d(x, kernel, strides, padding, dilation)
+
+
+def _step_conv_by_parts(inputs, kernel, strides, padding, dilation):
+    """:func:`_sum_of_part_convs` of :func:`_step_conv`; where oneDNN's apply to every
+    part, each adds the float32 sum of the ones before as it writes its output (no
+    separate additions)."""
+    if kernel.shape[:2] == (1, 1) or not all(_onednn_float32_applies(x, kernel) for x in inputs):
+        return _sum_of_part_convs(inputs, kernel, _lax_conv2d, strides, padding, dilation)
+    total = None
+    for x, rows in zip(inputs, _kernel_rows(kernel, [x.shape[-1] for x in inputs])):
+        total = onednn.onednn_conv2d(x, rows, strides, padding, dilation, None, total)
+    return total
 
 
 def _onednn_conv2d(x, kernel, bias, strides, padding, dilation):

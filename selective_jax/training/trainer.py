@@ -129,12 +129,14 @@ def train_step(
     schedule: optax.Schedule,
     max_disp: float = 192.0,
     taps_min_macs: int = 0,
+    onednn_convs: bool = False,
 ) -> tuple[TrainState, dict[str, jax.Array]]:
     """One optimizer step on the official sequence loss. Pure; jit it once.
 
     ``taps_min_macs``: on CPU, the convolutions whose kernel gradient takes at least this
     many multiply-adds compute it as matrix products (``layers.prefer_tap_kernel_gradients``;
-    :func:`step_taps_min_macs`)."""
+    :func:`step_taps_min_macs`); ``onednn_convs``: their forward and input gradients as
+    oneDNN's convolutions, where it runs (``layers.onednn_step_convolutions``; one device)."""
 
     def loss_fn(params):
         out, updates = state.apply_fn(
@@ -151,7 +153,7 @@ def train_step(
         )
         return loss, (metrics, updates.get("batch_stats", state.batch_stats))
 
-    with layers.prefer_tap_kernel_gradients(min_macs=taps_min_macs):  # compiled once, run many times
+    with layers.prefer_tap_kernel_gradients(min_macs=taps_min_macs), layers.onednn_step_convolutions(onednn_convs):
         (loss, (metrics, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     grad_norm = optax.tree.norm(grads)
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & (state.bad_step < 0)
@@ -208,7 +210,7 @@ class Trainer:
         self.data_sharding = NamedSharding(self.mesh, P("data"))
         step = functools.partial(
             train_step, train_iters=self.train_iters, schedule=self.schedule, max_disp=self.max_disp,
-            taps_min_macs=step_taps_min_macs(self.mesh.devices.size),
+            taps_min_macs=step_taps_min_macs(self.mesh.devices.size), onednn_convs=self.mesh.devices.size == 1,
         )
         self.step = jax.jit(
             step,
