@@ -547,8 +547,8 @@ def _input_gradients(inputs, kernel, strides, padding, dilation, out_grad) -> li
             grads.append(_strided_input_gradient(out_grad, rows, x.shape, strides, padding))
             continue
         flipped_padding = tuple((k - 1 - lo, k - 1 - hi) for k, (lo, hi) in zip(rows.shape[:2], padding))
-        if (strides == (1, 1) and dilation == (1, 1) and rows.shape[:2] != (1, 1)
-                and min(min(pad) for pad in flipped_padding) >= 0 and _onednn_float32_applies(out_grad, rows)):
+        if (strides == (1, 1) and dilation == (1, 1) and min(min(pad) for pad in flipped_padding) >= 0
+                and _onednn_float32_applies(out_grad, rows)):
             # A stride-1 conv's input gradient is the conv of the output gradient with the
             # kernel turned round (taps flipped, in and out swapped), padded by k - 1 - p.
             flipped = rows[::-1, ::-1].transpose(0, 1, 3, 2)
@@ -750,9 +750,17 @@ def onednn_applies(x: jax.Array, kernel: jax.Array) -> bool:
     Zen 4 VM (3x3, 384 -> 128 at 96x128: 27.6 against 73.1 ms; 64 -> 64 at 384x512: 36.9
     against 139.9), as fast as torch's. GPUs and TPUs keep XLA's."""
     return (
+        x.dtype == jnp.bfloat16 and kernel.dtype == jnp.bfloat16 and onednn.has_bfloat16_kernels()
+        and _onednn_runs(x)
+    )
+
+
+def _onednn_runs(x: jax.Array) -> bool:
+    """On CPU where this jaxlib runs oneDNN's convolution (:func:`onednn.available`), for an
+    input of concrete sizes, not inside ``cpu_conv_forms(False)``."""
+    return (
         _CPU_CONV_FORMS.get() is not False and jax.default_backend() == "cpu" and has_concrete_sizes(x)
-        and x.dtype == jnp.bfloat16 and kernel.dtype == jnp.bfloat16
-        and onednn.has_bfloat16_kernels() and onednn.available()
+        and onednn.available()
     )
 
 
@@ -777,34 +785,30 @@ def onednn_step_convolutions(enabled: bool = True) -> Iterator[None]:
 
 
 def _onednn_float32_applies(x: jax.Array, kernel: jax.Array) -> bool:
-    """Inside :func:`onednn_step_convolutions`, on CPU where this jaxlib runs oneDNN's
-    convolution (:func:`onednn.available`), float32 input and kernel of concrete sizes, not
-    inside ``cpu_conv_forms(False)``."""
+    """Inside :func:`onednn_step_convolutions`, a float32 input and kernel of more than one
+    tap (a 1x1 conv is a matrix product already) where oneDNN's convolution runs
+    (:func:`_onednn_runs`)."""
     return (
-        _ONEDNN_STEP_CONVS.get() and _CPU_CONV_FORMS.get() is not False and jax.default_backend() == "cpu"
-        and has_concrete_sizes(x) and x.dtype == jnp.float32 and kernel.dtype == jnp.float32 and onednn.available()
+        _ONEDNN_STEP_CONVS.get() and x.dtype == jnp.float32 and kernel.dtype == jnp.float32
+        and kernel.shape[:2] != (1, 1) and _onednn_runs(x)
     )
 
 
 def _step_conv(x, kernel, strides, padding, dilation):
     """One conv of the training step's "taps" convs: oneDNN's where it applies
-    (:func:`_onednn_float32_applies`; not a 1x1 kernel, a matrix product already), else
-    :func:`_lax_conv2d`."""
-    if kernel.shape[:2] != (1, 1) and _onednn_float32_applies(x, kernel):
+    (:func:`_onednn_float32_applies`), else :func:`_lax_conv2d`."""
+    if _onednn_float32_applies(x, kernel):
         return onednn.onednn_conv2d(x, kernel, strides, padding, dilation)
     return _lax_conv2d(x, kernel, strides, padding, dilation)
 
 
 def _step_conv_by_parts(inputs, kernel, strides, padding, dilation):
-    """:func:`_sum_of_part_convs` of :func:`_step_conv`; where oneDNN's apply to every
-    part, each adds the float32 sum of the ones before as it writes its output (no
-    separate additions)."""
-    if kernel.shape[:2] == (1, 1) or not all(_onednn_float32_applies(x, kernel) for x in inputs):
-        return _sum_of_part_convs(inputs, kernel, _lax_conv2d, strides, padding, dilation)
-    total = None
-    for x, rows in zip(inputs, _kernel_rows(kernel, [x.shape[-1] for x in inputs])):
-        total = onednn.onednn_conv2d(x, rows, strides, padding, dilation, None, total)
-    return total
+    """:func:`_sum_of_part_convs` of :func:`_lax_conv2d`, or where oneDNN's apply to every
+    part (:func:`_onednn_float32_applies`) their chain, each adding the float32 sum before it
+    (:func:`_onednn_conv2d_by_parts`: no separate additions)."""
+    if all(_onednn_float32_applies(x, kernel) for x in inputs):
+        return _onednn_conv2d_by_parts(inputs, kernel, None, strides, padding, dilation)
+    return _sum_of_part_convs(inputs, kernel, _lax_conv2d, strides, padding, dilation)
 
 
 def _onednn_conv2d(x, kernel, bias, strides, padding, dilation):
